@@ -1,0 +1,36 @@
+"""Dataset readers (Cornell, Jacquard), train/test splits and training augmentation.
+
+Every reader returns :class:`GraspSample` records and satisfies the :class:`GraspDataset`
+protocol; splits work on indices into such a dataset; augmentation maps a sample to a new one.
+"""
+
+from aegdn_core.datasets.augment import DEFAULT_ZOOM_RANGE, random_rotate_zoom, rotate_zoom
+from aegdn_core.datasets.cornell import CornellDataset, read_cornell_rectangles
+from aegdn_core.datasets.jacquard import (
+    JacquardDataset,
+    JacquardDepth,
+    read_jacquard_grasps,
+    write_jacquard_grasps,
+)
+from aegdn_core.datasets.sample import GraspDataset, GraspSample, read_depth_tiff, read_rgb_image
+from aegdn_core.datasets.splits import DEFAULT_TEST_FRACTION, Split, image_wise_split, object_wise_split
+
+__all__ = [
+    "DEFAULT_TEST_FRACTION",
+    "DEFAULT_ZOOM_RANGE",
+    "CornellDataset",
+    "GraspDataset",
+    "GraspSample",
+    "JacquardDataset",
+    "JacquardDepth",
+    "Split",
+    "image_wise_split",
+    "object_wise_split",
+    "random_rotate_zoom",
+    "read_cornell_rectangles",
+    "read_depth_tiff",
+    "read_jacquard_grasps",
+    "read_rgb_image",
+    "rotate_zoom",
+    "write_jacquard_grasps",
+]

@@ -1,0 +1,144 @@
+"""Reader (and grasp-file writer) of the Jacquard dataset in its published layout (SPEC §4).
+
+Layout: one folder per object, named by the object's hash, holding per view
+``<view>_<hash>_RGB.png`` (1024×1024), ``_perfect_depth.tiff`` and ``_stereo_depth.tiff`` (float32
+metres, LZW; stereo marks invalid pixels with -1) and ``_grasps.txt``.
+
+A grasp line is ``x;y;theta;w;h``: centre in pixels, ``theta`` in degrees measured clockwise on
+screen (the opposite sign to our counter-clockwise convention, so ``angle_rad = -radians(theta)``),
+``w`` the gripper opening and ``h`` the jaw size, both in pixels. The same ``(x, y, theta, w)``
+often repeats with several ``h``; every line is kept as its own rectangle, since evaluation counts
+a prediction correct when it matches any of them.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import re
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Literal, get_args
+
+from aegdn_core.datasets.sample import GraspSample, read_depth_tiff, read_rgb_image
+from aegdn_core.errors import DatasetError
+from aegdn_core.grasp import GraspRectangle
+
+__all__ = [
+    "JacquardDataset",
+    "JacquardDepth",
+    "read_jacquard_grasps",
+    "write_jacquard_grasps",
+]
+
+_LOG = logging.getLogger(__name__)
+
+JacquardDepth = Literal["perfect", "stereo"]
+"""Which depth map a Jacquard view is read with: the rendered one or the simulated stereo one."""
+
+FIELDS_PER_GRASP = 5
+WRITE_DECIMALS = 5
+_GRASP_FILE = re.compile(r"^(?P<view>\d+)_(?P<hash>.+)_grasps\.txt$")
+_GRASP_SUFFIX = "_grasps.txt"
+
+
+def read_jacquard_grasps(path: str | os.PathLike[str]) -> list[GraspRectangle]:
+    """Rectangles of one ``_grasps.txt`` file, one per non-empty line, in file order."""
+    file = Path(path)
+    try:
+        text = file.read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError) as err:
+        raise DatasetError(f"cannot read Jacquard grasp file {file}: {err}") from err
+    rectangles: list[GraspRectangle] = []
+    for line_number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        fields = line.split(";")
+        try:
+            if len(fields) != FIELDS_PER_GRASP:
+                raise ValueError(f"{len(fields)} fields")
+            x, y, theta_deg, opening_px, jaw_px = (float(field) for field in fields)
+        except ValueError as err:
+            raise DatasetError(f"{file}:{line_number}: expected 'x;y;theta;w;h', got {line.strip()!r}") from err
+        rectangles.append(GraspRectangle(x, y, -math.radians(theta_deg), opening_px, jaw_px))
+    return rectangles
+
+
+def write_jacquard_grasps(path: str | os.PathLike[str], rectangles: Iterable[GraspRectangle]) -> None:
+    """Write rectangles as a Jacquard ``_grasps.txt`` file (LF line ends); inverse of the reader.
+
+    Values are written with 5 decimals, so a round trip is exact to 1e-5 px and 1e-5 degrees.
+    """
+    file = Path(path)
+    lines: list[str] = []
+    for rect in rectangles:
+        # +0.0 turns -0.0 into 0.0 so that an angle of zero is not written as "-0.00000".
+        values = (rect.center_x, rect.center_y, -math.degrees(rect.angle_rad) + 0.0, rect.opening_px, rect.jaw_px)
+        if not all(math.isfinite(value) for value in values):
+            raise DatasetError(f"cannot write a non-finite grasp to {file}: {rect}")
+        lines.append(";".join(f"{value:.{WRITE_DECIMALS}f}" for value in values))
+    try:
+        file.write_text("".join(f"{line}\n" for line in lines), encoding="ascii")
+    except OSError as err:
+        raise DatasetError(f"cannot write Jacquard grasp file {file}: {err}") from err
+
+
+class JacquardDataset:
+    """The Jacquard views found under ``root`` (any depth of folders).
+
+    Object id: the view's folder name, which is the object's hash. Sample id: ``<view>_<hash>``.
+    ``depth`` selects the perfect (rendered) or stereo depth map; the stereo map's -1 become NaN.
+    Pair files are checked when the dataset is opened.
+    """
+
+    def __init__(self, root: str | os.PathLike[str], depth: JacquardDepth = "perfect") -> None:
+        if depth not in get_args(JacquardDepth):
+            raise ValueError(f"depth must be one of {get_args(JacquardDepth)}, got {depth!r}")
+        self._root = Path(root)
+        if not self._root.is_dir():
+            raise DatasetError(f"Jacquard root {self._root} is not a folder")
+        self._depth_suffix = f"_{depth}_depth.tiff"
+        grasp_files = sorted(
+            (path for path in self._root.rglob(f"*{_GRASP_SUFFIX}") if _GRASP_FILE.match(path.name)),
+            key=lambda path: (path.parent.name, path.name),
+        )
+        if not grasp_files:
+            raise DatasetError(f"no <view>_<hash>_grasps.txt files under {self._root}")
+        self._grasp_files = tuple(grasp_files)
+        self._sample_ids = tuple(path.name[: -len(_GRASP_SUFFIX)] for path in grasp_files)
+        self._object_ids = tuple(path.parent.name for path in grasp_files)
+        for path, sample_id in zip(grasp_files, self._sample_ids, strict=True):
+            for pair in (path.with_name(f"{sample_id}_RGB.png"), path.with_name(sample_id + self._depth_suffix)):
+                if not pair.is_file():
+                    raise DatasetError(f"Jacquard sample {sample_id}: missing {pair}")
+        _LOG.info(
+            "Jacquard: %d views of %d objects under %s",
+            len(self._sample_ids),
+            len(set(self._object_ids)),
+            self._root,
+        )
+
+    def __len__(self) -> int:
+        return len(self._sample_ids)
+
+    @property
+    def sample_ids(self) -> tuple[str, ...]:
+        return self._sample_ids
+
+    @property
+    def object_ids(self) -> tuple[str, ...]:
+        return self._object_ids
+
+    def load(self, index: int) -> GraspSample:
+        if not 0 <= index < len(self._sample_ids):
+            raise IndexError(f"sample index {index} outside [0, {len(self._sample_ids)})")
+        grasp_file = self._grasp_files[index]
+        sample_id = self._sample_ids[index]
+        return GraspSample(
+            rgb=read_rgb_image(grasp_file.with_name(f"{sample_id}_RGB.png")),
+            depth_m=read_depth_tiff(grasp_file.with_name(sample_id + self._depth_suffix)),
+            rectangles=tuple(read_jacquard_grasps(grasp_file)),
+            object_id=self._object_ids[index],
+            sample_id=sample_id,
+        )

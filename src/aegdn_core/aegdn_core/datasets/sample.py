@@ -1,0 +1,107 @@
+"""The record every dataset reader returns, the interface they share, and their image readers.
+
+A :class:`GraspSample` holds one labelled RGB-D view: ``rgb`` ``uint8[H, W, 3]`` in RGB order,
+``depth_m`` ``float32[H, W]`` in metres with NaN wherever the depth is unknown, and the positive
+grasp rectangles in the pixel convention of :mod:`aegdn_core.grasp`.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from aegdn_core.errors import DatasetError
+from aegdn_core.grasp import GraspRectangle
+
+__all__ = [
+    "GraspDataset",
+    "GraspSample",
+    "read_depth_tiff",
+    "read_rgb_image",
+]
+
+RGB_CHANNELS = 3
+
+
+@dataclass(frozen=True, eq=False)
+class GraspSample:
+    """One labelled RGB-D view.
+
+    ``eq=False`` because element-wise array comparison has no single truth value; compare the
+    fields explicitly instead.
+    """
+
+    rgb: NDArray[np.uint8]
+    depth_m: NDArray[np.float32]
+    rectangles: tuple[GraspRectangle, ...]
+    object_id: str
+    sample_id: str
+
+    def __post_init__(self) -> None:
+        rgb, depth = self.rgb, self.depth_m
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != RGB_CHANNELS:
+            raise DatasetError(
+                f"sample {self.sample_id!r}: rgb must be uint8[H, W, 3], got {rgb.dtype}{list(rgb.shape)}"
+            )
+        if depth.dtype != np.float32 or depth.shape != rgb.shape[:2]:
+            raise DatasetError(
+                f"sample {self.sample_id!r}: depth_m must be float32{list(rgb.shape[:2])}, "
+                f"got {depth.dtype}{list(depth.shape)}"
+            )
+        # A list would make the "frozen" record mutable through its contents.
+        object.__setattr__(self, "rectangles", tuple(self.rectangles))
+
+
+@runtime_checkable
+class GraspDataset(Protocol):
+    """An indexable collection of labelled views (Cornell, Jacquard, our synthetic set)."""
+
+    def __len__(self) -> int:
+        """Number of samples."""
+        ...
+
+    @property
+    def sample_ids(self) -> tuple[str, ...]:
+        """A unique name per sample, in index order."""
+        ...
+
+    @property
+    def object_ids(self) -> tuple[str, ...]:
+        """The object (group) each sample shows, in index order; used by object-wise splits."""
+        ...
+
+    def load(self, index: int) -> GraspSample:
+        """Read sample ``index`` from disk."""
+        ...
+
+
+def read_rgb_image(path: str | os.PathLike[str]) -> NDArray[np.uint8]:
+    """Read a colour image as ``uint8[H, W, 3]`` in RGB order (OpenCV reads BGR)."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DatasetError(f"cannot read colour image {Path(path)}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def read_depth_tiff(path: str | os.PathLike[str]) -> NDArray[np.float32]:
+    """Read a single-channel float32 depth TIFF in metres; non-positive values become NaN.
+
+    Both Cornell (uncompressed) and Jacquard (LZW) depth TIFFs are read by OpenCV. Jacquard's
+    stereo depth marks invalid pixels with -1; no real depth is zero or negative, so every such
+    value is treated as unknown.
+    """
+    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if depth is None:
+        raise DatasetError(f"cannot read depth image {Path(path)}")
+    if depth.dtype != np.float32 or depth.ndim != 2:
+        raise DatasetError(
+            f"depth image {Path(path)} must be single-channel float32, got {depth.dtype}{list(depth.shape)}"
+        )
+    depth[depth <= 0.0] = np.nan
+    return depth

@@ -1,0 +1,262 @@
+"""Tests of the Jacquard reader and grasp-file writer, on files made here and on a real Jacquard object."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from aegdn_core.datasets import (
+    GraspDataset,
+    JacquardDataset,
+    read_jacquard_grasps,
+    write_jacquard_grasps,
+)
+from aegdn_core.errors import DatasetError
+from aegdn_core.grasp import GraspRectangle, wrap_angle
+
+REAL_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real"
+REAL_JACQUARD = REAL_DATA / "jacquard"
+REAL_HASH = "1a9fa4c269cfcc1b738e43095496b061"
+REAL_OBJECT = REAL_JACQUARD / REAL_HASH
+JACQUARD_SHAPE_HW = (1024, 1024)
+STEREO_INVALID = -1.0
+# How far along the jaw (across the grasp axis) a point still lies on the grasped part.
+ALONG_JAW_PX = 30.0
+# Beyond the fingertips, along the grasp axis, as a fraction of the opening.
+BEYOND_FINGERS = 0.6
+
+
+def real_object() -> Path:
+    if not REAL_OBJECT.is_dir():
+        pytest.skip(f"real Jacquard object not found at {REAL_OBJECT}")
+    return REAL_OBJECT
+
+
+def grasp_file(view: int) -> Path:
+    return real_object() / f"{view}_{REAL_HASH}_grasps.txt"
+
+
+def write_view(folder: Path, view: int, object_hash: str, lines: list[str]) -> str:
+    """A tiny Jacquard view (6×6) with perfect and stereo depth; returns its sample id."""
+    folder.mkdir(parents=True, exist_ok=True)
+    prefix = f"{view}_{object_hash}"
+    (folder / f"{prefix}_grasps.txt").write_text("\n".join(lines) + "\n")
+    cv2.imwrite(str(folder / f"{prefix}_RGB.png"), np.zeros((6, 6, 3), np.uint8))
+    cv2.imwrite(str(folder / f"{prefix}_perfect_depth.tiff"), np.full((6, 6), 1.5, np.float32))
+    stereo = np.full((6, 6), 1.5, np.float32)
+    stereo[0, 0] = STEREO_INVALID
+    cv2.imwrite(str(folder / f"{prefix}_stereo_depth.tiff"), stereo)
+    return prefix
+
+
+def fraction_on_mask(mask: np.ndarray, points: list[np.ndarray]) -> float:
+    return float(np.mean([mask[round(p[1]), round(p[0])] > 0 for p in points]))
+
+
+# --- grasp files -------------------------------------------------------------------------------
+
+
+def test_grasp_line_gives_centre_sizes_and_the_angle_with_flipped_sign(tmp_path: Path) -> None:
+    path = tmp_path / "0_x_grasps.txt"
+    path.write_text("100.5;200.25;30;40;10\r\n")
+    [rect] = read_jacquard_grasps(path)
+    assert (rect.center_x, rect.center_y) == (100.5, 200.25)
+    assert rect.angle_rad == pytest.approx(-math.pi / 6)
+    assert (rect.opening_px, rect.jaw_px) == (40.0, 10.0)
+
+
+def test_line_with_four_fields_is_an_error_naming_the_line(tmp_path: Path) -> None:
+    path = tmp_path / "g.txt"
+    path.write_text("1;2;3;4;5\n1;2;3;4\n")
+    with pytest.raises(DatasetError, match=r"g\.txt:2: expected 'x;y;theta;w;h'"):
+        read_jacquard_grasps(path)
+
+
+def test_line_with_a_word_is_an_error(tmp_path: Path) -> None:
+    path = tmp_path / "g.txt"
+    path.write_text("1;2;three;4;5\n")
+    with pytest.raises(DatasetError, match="g.txt:1: expected"):
+        read_jacquard_grasps(path)
+
+
+def test_missing_grasp_file_is_a_dataset_error(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="cannot read Jacquard grasp file"):
+        read_jacquard_grasps(tmp_path / "absent.txt")
+
+
+def test_written_grasps_read_back_within_a_thousandth(tmp_path: Path) -> None:
+    rng = np.random.default_rng(7)
+    rects = [
+        GraspRectangle(*rng.uniform(0, 1024, 2), rng.uniform(-math.pi, math.pi), *rng.uniform(1, 150, 2))
+        for _ in range(50)
+    ] + [GraspRectangle(10.0, 20.0, -math.pi / 2, 30.0, 8.0)]
+    path = tmp_path / "round.txt"
+    write_jacquard_grasps(path, rects)
+    back = read_jacquard_grasps(path)
+    assert len(back) == len(rects)
+    for original, read in zip(rects, back, strict=True):
+        assert (read.center_x, read.center_y) == pytest.approx((original.center_x, original.center_y), abs=1e-3)
+        assert (read.opening_px, read.jaw_px) == pytest.approx((original.opening_px, original.jaw_px), abs=1e-3)
+        assert abs(wrap_angle(read.angle_rad - original.angle_rad)) < math.radians(1e-3)
+
+
+def test_written_line_uses_the_jacquard_angle_sign(tmp_path: Path) -> None:
+    path = tmp_path / "one.txt"
+    write_jacquard_grasps(path, [GraspRectangle(1.0, 2.0, math.radians(25.0), 30.0, 6.0)])
+    x, y, theta, w, h = (float(v) for v in path.read_text().strip().split(";"))
+    assert (x, y, theta, w, h) == pytest.approx((1.0, 2.0, -25.0, 30.0, 6.0))
+
+
+def test_zero_angle_is_written_without_a_minus_sign(tmp_path: Path) -> None:
+    path = tmp_path / "zero.txt"
+    write_jacquard_grasps(path, [GraspRectangle(1.0, 2.0, 0.0, 30.0, 6.0)])
+    assert path.read_text().split(";")[2] == "0.00000"
+
+
+def test_writing_a_non_finite_grasp_is_an_error(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="cannot write a non-finite grasp"):
+        write_jacquard_grasps(tmp_path / "nan.txt", [GraspRectangle(math.nan, 2.0, 0.0, 30.0, 6.0)])
+
+
+def test_writing_into_a_missing_folder_is_a_dataset_error(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="cannot write Jacquard grasp file"):
+        write_jacquard_grasps(tmp_path / "absent" / "g.txt", [GraspRectangle(1.0, 2.0, 0.0, 30.0, 6.0)])
+
+
+# --- the dataset on files made here ------------------------------------------------------------
+
+
+def test_dataset_names_samples_by_view_and_objects_by_folder(tmp_path: Path) -> None:
+    write_view(tmp_path / "bbb", 1, "bbb", ["1;2;3;4;5"])
+    write_view(tmp_path / "aaa", 0, "aaa", ["1;2;3;4;5", "1;2;3;4;6"])
+    write_view(tmp_path / "bbb", 0, "bbb", ["1;2;3;4;5"])
+    dataset = JacquardDataset(tmp_path)
+    assert isinstance(dataset, GraspDataset)
+    assert dataset.sample_ids == ("0_aaa", "0_bbb", "1_bbb")
+    assert dataset.object_ids == ("aaa", "bbb", "bbb")
+    assert len(dataset.load(0).rectangles) == 2
+
+
+def test_stereo_depth_turns_minus_one_into_nan_and_perfect_depth_is_whole(tmp_path: Path) -> None:
+    write_view(tmp_path / "aaa", 0, "aaa", ["1;2;3;4;5"])
+    stereo = JacquardDataset(tmp_path, depth="stereo").load(0).depth_m
+    assert np.isnan(stereo[0, 0])
+    assert np.isnan(stereo).sum() == 1
+    assert np.isfinite(JacquardDataset(tmp_path, depth="perfect").load(0).depth_m).all()
+
+
+def test_unknown_depth_kind_is_a_value_error(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="depth must be one of"):
+        JacquardDataset(tmp_path, depth="lidar")  # type: ignore[arg-type]
+
+
+def test_missing_stereo_depth_is_named_when_the_dataset_opens(tmp_path: Path) -> None:
+    prefix = write_view(tmp_path / "aaa", 0, "aaa", ["1;2;3;4;5"])
+    (tmp_path / "aaa" / f"{prefix}_stereo_depth.tiff").unlink()
+    JacquardDataset(tmp_path, depth="perfect")
+    with pytest.raises(DatasetError, match=r"missing .*0_aaa_stereo_depth\.tiff"):
+        JacquardDataset(tmp_path, depth="stereo")
+
+
+def test_missing_colour_image_is_named_when_the_dataset_opens(tmp_path: Path) -> None:
+    prefix = write_view(tmp_path / "aaa", 0, "aaa", ["1;2;3;4;5"])
+    (tmp_path / "aaa" / f"{prefix}_RGB.png").unlink()
+    with pytest.raises(DatasetError, match=r"missing .*0_aaa_RGB\.png"):
+        JacquardDataset(tmp_path)
+
+
+def test_root_without_views_is_an_error(tmp_path: Path) -> None:
+    (tmp_path / "notes_grasps.txt").write_text("")
+    with pytest.raises(DatasetError, match="no <view>_<hash>_grasps.txt files"):
+        JacquardDataset(tmp_path)
+
+
+def test_root_that_is_not_a_folder_is_an_error(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="is not a folder"):
+        JacquardDataset(tmp_path / "absent")
+
+
+def test_index_outside_the_dataset_is_an_index_error(tmp_path: Path) -> None:
+    write_view(tmp_path / "aaa", 0, "aaa", ["1;2;3;4;5"])
+    with pytest.raises(IndexError, match=r"sample index -1 outside"):
+        JacquardDataset(tmp_path).load(-1)
+
+
+# --- a real Jacquard object --------------------------------------------------------------------
+
+
+def test_real_first_grasp_line_read_by_hand() -> None:
+    path = grasp_file(0)
+    assert path.read_text().split("\n")[0].strip() == "470.14815;253.89551;68.2615;25.5;25.6211"
+    first = read_jacquard_grasps(path)[0]
+    assert (first.center_x, first.center_y) == (470.14815, 253.89551)
+    # 68.2615 degrees clockwise on screen is -1.19139 rad in our counter-clockwise convention.
+    assert first.angle_rad == pytest.approx(-1.191388, abs=1e-6)
+    assert (first.opening_px, first.jaw_px) == (25.5, 25.6211)
+
+
+@pytest.mark.parametrize("view", [0, 1, 2])
+def test_real_file_gives_one_rectangle_per_line_with_repeated_grasps_kept(view: int) -> None:
+    path = grasp_file(view)
+    lines = [line for line in path.read_text().split("\n") if line.strip()]
+    rects = read_jacquard_grasps(path)
+    assert len(rects) == len(lines)
+    unique_grasps = {(r.center_x, r.center_y, r.angle_rad, r.opening_px) for r in rects}
+    assert len(unique_grasps) < len(rects)
+    jaws_of_first = {r.jaw_px for r in rects if (r.center_x, r.center_y) == (rects[0].center_x, rects[0].center_y)}
+    assert len(jaws_of_first) > 1
+
+
+@pytest.mark.parametrize("view", [0, 1, 2])
+def test_real_grasps_straddle_the_object_only_with_the_flipped_angle_sign(view: int) -> None:
+    """Along the jaw the points lie on the grasped bar; past the fingertips they lie off it."""
+    mask = cv2.imread(str(real_object() / f"{view}_{REAL_HASH}_mask.png"), cv2.IMREAD_GRAYSCALE)
+    rects = read_jacquard_grasps(grasp_file(view))
+
+    def probes(angle_of: float) -> tuple[float, float]:
+        along_jaw, beyond = [], []
+        for rect in rects:
+            angle = angle_of * rect.angle_rad
+            axis = np.array([math.cos(angle), -math.sin(angle)])
+            across = np.array([-axis[1], axis[0]])
+            centre = np.array([rect.center_x, rect.center_y])
+            for side in (-1.0, 1.0):
+                along_jaw.append(centre + side * ALONG_JAW_PX * across)
+                beyond.append(centre + side * BEYOND_FINGERS * rect.opening_px * axis)
+        return fraction_on_mask(mask, along_jaw), fraction_on_mask(mask, beyond)
+
+    on_jaw, past_fingers = probes(1.0)
+    unflipped_on_jaw, _ = probes(-1.0)
+    assert on_jaw > 0.75
+    assert past_fingers < 0.2
+    assert on_jaw > unflipped_on_jaw + 0.2
+
+
+def test_real_views_have_1024_square_images_and_the_object_hash_as_object() -> None:
+    dataset = JacquardDataset(real_object().parent)
+    assert dataset.sample_ids == tuple(f"{view}_{REAL_HASH}" for view in range(3))
+    assert dataset.object_ids == (REAL_HASH,) * 3
+    sample = dataset.load(1)
+    assert sample.rgb.shape == (*JACQUARD_SHAPE_HW, 3)
+    with Image.open(real_object() / f"1_{REAL_HASH}_RGB.png") as image:
+        assert np.array_equal(sample.rgb, np.asarray(image.convert("RGB")))
+    assert np.isfinite(sample.depth_m).all()
+    assert 1.0 < float(np.median(sample.depth_m)) < 2.0
+
+
+def test_real_stereo_depth_is_nan_exactly_where_the_file_has_minus_one() -> None:
+    dataset = JacquardDataset(real_object().parent, depth="stereo")
+    for index, sample_id in enumerate(dataset.sample_ids):
+        with Image.open(real_object() / f"{sample_id}_stereo_depth.tiff") as image:
+            raw = np.asarray(image, dtype=np.float32)
+        depth = dataset.load(index).depth_m
+        invalid = raw == STEREO_INVALID
+        assert invalid.any()
+        assert np.array_equal(np.isnan(depth), invalid)
+        assert not (depth == STEREO_INVALID).any()
+        assert np.array_equal(depth[~invalid], raw[~invalid])

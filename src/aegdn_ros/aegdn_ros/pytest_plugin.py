@@ -1,0 +1,50 @@
+"""Pytest plugin loaded by every test run of the workspace (``-p aegdn_ros.pytest_plugin``).
+
+It refuses to run without loopback-only DDS discovery, gives each session its own ROS log folder, and
+removes the Fast DDS shared-memory files that the session's processes leave behind.
+Importing it must stay cheap and ROS-free: the core's tests load it too.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import pytest
+
+__all__ = ["REQUIRED_DISCOVERY_RANGE", "pytest_sessionstart", "pytest_sessionfinish"]
+
+REQUIRED_DISCOVERY_RANGE = "LOCALHOST"
+_SHM_DIR = Path("/dev/shm")
+
+
+def _fastdds_shm_files() -> set[str]:
+    if not _SHM_DIR.is_dir():
+        return set()
+    return {p.name for p in _SHM_DIR.iterdir() if p.name.startswith(("fastrtps_", "fast_datasharing"))}
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Abort the whole run when DDS could multicast off the machine."""
+    discovery_range = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
+    if discovery_range != REQUIRED_DISCOVERY_RANGE:
+        raise pytest.UsageError(
+            "refusing to run: ROS_AUTOMATIC_DISCOVERY_RANGE must be LOCALHOST "
+            f"(it is {discovery_range!r}); source scripts/env.sh or run scripts/test.sh"
+        )
+    os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="aegdn-test-roslog-"))
+    session.config.stash[_shm_before_key] = _fastdds_shm_files()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Let Fast DDS remove the segments of dead participants; then our own leftovers."""
+    before = session.config.stash.get(_shm_before_key, set())
+    fastdds = shutil.which("fastdds")
+    if fastdds and _fastdds_shm_files() - before:
+        subprocess.run([fastdds, "shm", "clean"], check=False, capture_output=True, timeout=30)
+
+
+_shm_before_key = pytest.StashKey[set]()

@@ -1,0 +1,21 @@
+from setuptools import find_packages, setup
+
+PACKAGE = "grasp_sim_bridge"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="AE-GDN ROS maintainers",
+    maintainer_email="maintainers@aegdn-ros.invalid",
+    description="See package.xml.",
+    license="Apache-2.0",
+    extras_require={"test": ["pytest"]},
+    entry_points={"console_scripts": []},
+)
