@@ -73,9 +73,7 @@ class CameraIntrinsics:
             if not math.isfinite(value):
                 raise InputError(f"camera {name} must be finite, got {value}")
         if self.width <= 0 or self.height <= 0:
-            raise InputError(
-                f"camera image size must be positive, got {self.width}x{self.height}"
-            )
+            raise InputError(f"camera image size must be positive, got {self.width}x{self.height}")
 
     @classmethod
     def from_k(cls, k: Sequence[float], width: int, height: int) -> CameraIntrinsics:
@@ -124,8 +122,8 @@ def robust_depth_m(
         raise InputError(f"depth image must be [H, W], got shape {depth.shape}")
     if radius_px < 0:
         raise InputError(f"radius_px must be non-negative, got {radius_px}")
-    column = int(round(x))
-    row = int(round(y))
+    column = round(x)
+    row = round(y)
     window = depth[
         max(row - radius_px, 0) : max(row + radius_px + 1, 0),
         max(column - radius_px, 0) : max(column + radius_px + 1, 0),
@@ -137,9 +135,7 @@ def robust_depth_m(
     return float(np.median(valid))
 
 
-def deproject_pixel(
-    intrinsics: CameraIntrinsics, x: float, y: float, depth_m: float
-) -> NDArray[np.float64]:
+def deproject_pixel(intrinsics: CameraIntrinsics, x: float, y: float, depth_m: float) -> NDArray[np.float64]:
     """The point ``[3]`` (metres, optical frame) seen at pixel ``(x, y)`` at depth ``depth_m``."""
     _check_depth_m(depth_m)
     return np.array(
@@ -151,9 +147,7 @@ def deproject_pixel(
     )
 
 
-def project_point(
-    intrinsics: CameraIntrinsics, p_camera: NDArray[np.floating]
-) -> tuple[float, float]:
+def project_point(intrinsics: CameraIntrinsics, p_camera: NDArray[np.floating]) -> tuple[float, float]:
     """The pixel ``(x, y)`` at which the point ``p_camera`` ``[3]`` (metres, optical frame) appears."""
     point = np.asarray(p_camera, dtype=np.float64)
     if point.shape != (3,):
@@ -166,11 +160,12 @@ def project_point(
     )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class GraspPose:
     """A grasp in 3-D: ``T_frame_grasp`` ``[4, 4]`` maps grasp coordinates into ``frame``.
 
     The matrix is copied and made read-only, so the record cannot be changed through it.
+    Equality is identity: an element-wise array comparison has no single truth value.
     """
 
     T_frame_grasp: NDArray[np.float64]
@@ -240,9 +235,7 @@ def matrix_from_xyz_quat(pose: Sequence[float]) -> NDArray[np.float64]:
     """Homogeneous matrix ``[4, 4]`` from ``(x, y, z, qx, qy, qz, qw)``; the quaternion is normalised."""
     values = np.asarray(pose, dtype=np.float64).ravel()
     if values.size != _POSE_LENGTH:
-        raise InputError(
-            f"pose must have {_POSE_LENGTH} values (x, y, z, qx, qy, qz, qw), got {values.size}"
-        )
+        raise InputError(f"pose must have {_POSE_LENGTH} values (x, y, z, qx, qy, qz, qw), got {values.size}")
     if not np.all(np.isfinite(values)):
         raise InputError(f"pose contains non-finite values: {values.tolist()}")
     norm = float(np.linalg.norm(values[3:]))

@@ -77,9 +77,7 @@ def is_grasp_correct(
     if not 0.0 <= iou_threshold < 1.0:
         raise InputError(f"iou_threshold must lie in [0, 1), got {iou_threshold}")
     if not 0.0 <= max_angle_difference_rad <= math.pi / 2:
-        raise InputError(
-            f"max_angle_difference_rad must lie in [0, pi/2], got {max_angle_difference_rad}"
-        )
+        raise InputError(f"max_angle_difference_rad must lie in [0, pi/2], got {max_angle_difference_rad}")
     for truth in truths:
         # The angle test is cheap; only compute the polygon IoU when it passes.
         if angle_difference_rad(prediction.angle_rad, truth.angle_rad) > max_angle_difference_rad:

@@ -22,13 +22,13 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from aegdn_core.errors import InputError
 from aegdn_core.targets import WIDTH_SCALE_PX
 
 __all__ = [
+    "GIOU_TARGET",
     "MATCH_SHORTLIST_SIZE",
     "LossConfig",
     "LossTerms",
@@ -50,9 +50,10 @@ GIOU_TARGET = 0.5
 _POSITIVE_QUALITY = 0.5
 """Target quality above which a pixel counts as a labelled grasp centre (targets are 0/1)."""
 
-# Relative tolerance of the geometric predicates (a sine of an angle, or a fraction of an edge):
-# a point this close to a boundary counts as on it, so shared vertices and edges of touching or
-# identical polygons are kept despite rounding; the area error it can add is of order tol·size².
+# Relative tolerance of the geometric predicates: as a fraction of an edge parameter, and, times
+# the squared size of the pair, in px² for the side tests and the parallel-edge test. Points this
+# close to a boundary count as on it, so shared vertices and edges of touching or identical
+# polygons survive float32 rounding; the area error it can add is of order tol·size².
 _GEOMETRY_TOL = 1e-6
 # Guard for divisions by areas (px²): keeps IoU and GIoU finite for degenerate rectangles.
 _AREA_EPS = 1e-9
@@ -85,9 +86,7 @@ class LossConfig:
         if not math.isfinite(self.width_scale_px) or self.width_scale_px <= 0:
             raise InputError(f"width_scale_px must be positive, got {self.width_scale_px}")
         if not math.isfinite(self.jaw_to_opening_ratio) or self.jaw_to_opening_ratio <= 0:
-            raise InputError(
-                f"jaw_to_opening_ratio must be positive, got {self.jaw_to_opening_ratio}"
-            )
+            raise InputError(f"jaw_to_opening_ratio must be positive, got {self.jaw_to_opening_ratio}")
 
 
 class LossTerms(NamedTuple):
@@ -147,91 +146,104 @@ def polygon_area(polygon: Tensor) -> Tensor:
     return _cross(polygon, following).sum(dim=-1).abs() / 2
 
 
-def _inside_convex(points: Tensor, polygon: Tensor, winding: Tensor) -> Tensor:
-    """Bool ``[..., P]``: each of ``points [..., P, 2]`` lies in or on convex ``polygon [..., V, 2]``.
+def _signed_area_xy(x: Tensor, y: Tensor) -> Tensor:
+    """Signed shoelace area ``[...]`` of polygons given as ``x, y [..., V]``."""
+    return (x * torch.roll(y, -1, dims=-1) - y * torch.roll(x, -1, dims=-1)).sum(dim=-1) / 2
 
-    ``winding [...]`` is +1 or −1, the sign of the polygon's signed area, so either vertex order
-    works. Called without gradients: the result is only a mask.
+
+def _inside_convex(px: Tensor, py: Tensor, qx: Tensor, qy: Tensor, tolerance: Tensor) -> Tensor:
+    """Bool ``[..., P]``: points ``px, py [..., P]`` lie in or on convex polygons ``qx, qy [..., V]``.
+
+    Either winding works: the side of each edge is multiplied by the sign of the polygon's
+    area. ``tolerance [...]`` is in cross-product units (px²). Called without gradients: the
+    result is only a mask.
     """
-    edges = torch.roll(polygon, shifts=-1, dims=-2) - polygon
-    offsets = points.unsqueeze(-2) - polygon.unsqueeze(-3)
-    side = _cross(edges.unsqueeze(-3), offsets) * winding[..., None, None]
-    tolerance = _GEOMETRY_TOL * edges.norm(dim=-1).unsqueeze(-2) * offsets.norm(dim=-1)
-    return (side >= -tolerance).all(dim=-1)
-
-
-def _winding(polygon: Tensor) -> Tensor:
-    """+1 for counter-clockwise (in x-y axes) or degenerate polygons, −1 for clockwise."""
-    following = torch.roll(polygon, shifts=-1, dims=-2)
-    signed = _cross(polygon, following).sum(dim=-1)
-    return torch.where(signed < 0, -1.0, 1.0).to(polygon.dtype)
+    winding = torch.where(_signed_area_xy(qx, qy) < 0, -1.0, 1.0).to(qx.dtype)
+    ex = (torch.roll(qx, -1, dims=-1) - qx).unsqueeze(-2)
+    ey = (torch.roll(qy, -1, dims=-1) - qy).unsqueeze(-2)
+    side = ex * (py.unsqueeze(-1) - qy.unsqueeze(-2)) - ey * (px.unsqueeze(-1) - qx.unsqueeze(-2))
+    side = side * winding[..., None, None]
+    return (side >= -tolerance[..., None, None]).all(dim=-1)
 
 
 def convex_intersection_area(poly_a: Tensor, poly_b: Tensor) -> Tensor:
     """Area ``[...]`` of the intersection of convex polygons ``[..., A, 2]`` and ``[..., B, 2]``.
 
-    Leading dimensions broadcast. The intersection is the convex hull of three candidate sets:
-    vertices of A inside B, vertices of B inside A and crossings of an edge of A with an edge of
-    B. Candidates are masked (decided without gradients), ordered by angle around their mean and
-    closed with the shoelace formula; invalid slots repeat the first valid vertex and so add
-    zero. Every value that reaches the result is finite, so parallel edges, touching or empty
-    intersections and zero-area polygons give finite gradients.
+    Leading dimensions broadcast; either winding order works. The intersection is the convex
+    hull of three candidate sets: vertices of A inside B, vertices of B inside A and crossings
+    of an edge of A with an edge of B. Candidates are masked (decided without gradients),
+    ordered by angle around their mean and closed with the shoelace formula; invalid slots
+    repeat the first valid vertex and so add nothing. Every value that reaches the result is
+    finite, so parallel edges, touching or empty intersections and zero-area polygons give
+    finite gradients.
     """
     batch = torch.broadcast_shapes(poly_a.shape[:-2], poly_b.shape[:-2])
     a = poly_a.expand(*batch, *poly_a.shape[-2:])
     b = poly_b.expand(*batch, *poly_b.shape[-2:])
     # Working near the origin keeps float32 products of pixel coordinates accurate.
     origin = ((a.mean(dim=-2) + b.mean(dim=-2)) / 2).detach().unsqueeze(-2)
-    a = a - origin
-    b = b - origin
+    # Separate contiguous x and y tensors: the arithmetic below is far faster than on
+    # interleaved [..., 2] views.
+    ax, ay = ((a - origin).movedim(-1, 0)).contiguous()
+    bx, by = ((b - origin).movedim(-1, 0)).contiguous()
 
-    edges_a = torch.roll(a, shifts=-1, dims=-2) - a
-    edges_b = torch.roll(b, shifts=-1, dims=-2) - b
-    starts_a = a.unsqueeze(-2)
-    dirs_a = edges_a.unsqueeze(-2)
-    dirs_b = edges_b.unsqueeze(-3)
-    gap = b.unsqueeze(-3) - starts_a
-    denom = _cross(dirs_a, dirs_b)
+    eax = torch.roll(ax, -1, dims=-1) - ax
+    eay = torch.roll(ay, -1, dims=-1) - ay
+    ebx = torch.roll(bx, -1, dims=-1) - bx
+    eby = torch.roll(by, -1, dims=-1) - by
+    # Pairs [..., A, B]: edge i of A is ax + t·eax, edge j of B is bx + u·ebx.
+    gap_x = bx.unsqueeze(-2) - ax.unsqueeze(-1)
+    gap_y = by.unsqueeze(-2) - ay.unsqueeze(-1)
+    denom = eax.unsqueeze(-1) * eby.unsqueeze(-2) - eay.unsqueeze(-1) * ebx.unsqueeze(-2)
     with torch.no_grad():
-        lengths = dirs_a.norm(dim=-1) * dirs_b.norm(dim=-1)
-        crossing = denom.abs() > _GEOMETRY_TOL * lengths
+        size = torch.maximum(
+            torch.cat([ax, bx], dim=-1).abs().amax(dim=-1),
+            torch.cat([ay, by], dim=-1).abs().amax(dim=-1),
+        )
+        # One tolerance in px² per pair; dropping a crossing of edges this close to parallel,
+        # or keeping a vertex this close outside, changes the area by at most about it.
+        tolerance = _GEOMETRY_TOL * size.square()
+        crossing = denom.abs() > tolerance[..., None, None]
     # Parallel pairs divide by 1 instead of ~0; they are masked out, but their values must stay
     # finite because a masked NaN still poisons the backward pass of torch.where.
     safe_denom = torch.where(crossing, denom, torch.ones_like(denom))
-    t = _cross(gap, dirs_b) / safe_denom
-    u = _cross(gap, dirs_a) / safe_denom
-    crossings = (starts_a + t.unsqueeze(-1) * dirs_a).flatten(-3, -2)
+    t = (gap_x * eby.unsqueeze(-2) - gap_y * ebx.unsqueeze(-2)) / safe_denom
+    u = (gap_x * eay.unsqueeze(-1) - gap_y * eax.unsqueeze(-1)) / safe_denom
+    cross_x = (ax.unsqueeze(-1) + t * eax.unsqueeze(-1)).flatten(-2)
+    cross_y = (ay.unsqueeze(-1) + t * eay.unsqueeze(-1)).flatten(-2)
 
     with torch.no_grad():
         low, high = -_GEOMETRY_TOL, 1 + _GEOMETRY_TOL
         crossing = crossing & (t >= low) & (t <= high) & (u >= low) & (u <= high)
         valid = torch.cat(
             [
-                _inside_convex(a, b, _winding(b)),
-                _inside_convex(b, a, _winding(a)),
+                _inside_convex(ax, ay, bx, by, tolerance),
+                _inside_convex(bx, by, ax, ay, tolerance),
                 crossing.flatten(-2),
             ],
             dim=-1,
         )
-    candidates = torch.cat([a, b, crossings], dim=-2)
+    xs = torch.cat([ax, bx, cross_x], dim=-1)
+    ys = torch.cat([ay, by, cross_y], dim=-1)
 
     with torch.no_grad():
         count = valid.sum(dim=-1, keepdim=True)
-        masked = torch.where(valid.unsqueeze(-1), candidates, torch.zeros_like(candidates))
-        mean = masked.sum(dim=-2) / count.clamp(min=1)
-        offsets = candidates - mean.unsqueeze(-2)
-        key = torch.atan2(offsets[..., 1], offsets[..., 0])
-        key = torch.where(valid, key, torch.full_like(key, _INVALID_SORT_KEY))
+        mean_x = torch.where(valid, xs, 0.0).sum(dim=-1, keepdim=True) / count.clamp(min=1)
+        mean_y = torch.where(valid, ys, 0.0).sum(dim=-1, keepdim=True) / count.clamp(min=1)
+        key = torch.atan2(ys - mean_y, xs - mean_x)
+        key = torch.where(valid, key, _INVALID_SORT_KEY)
         order = torch.argsort(key, dim=-1)
         ordered_valid = torch.gather(valid, -1, order)
-    ordered = torch.gather(candidates, -2, order.unsqueeze(-1).expand(*order.shape, 2))
-    ordered = ordered - mean.unsqueeze(-2)
-    first = ordered[..., :1, :].expand_as(ordered)
-    ordered = torch.where(ordered_valid.unsqueeze(-1), ordered, first)
-    following = torch.roll(ordered, shifts=-1, dims=-2)
-    # Sorting by increasing atan2 winds counter-clockwise in x-y axes: the sum is >= 0 up to
-    # rounding, which the clamp removes.
-    area = (_cross(ordered, following).sum(dim=-1) / 2).clamp(min=0)
+    ox = torch.gather(xs, -1, order) - mean_x
+    oy = torch.gather(ys, -1, order) - mean_y
+    ox = torch.where(ordered_valid, ox, ox[..., :1])
+    oy = torch.where(ordered_valid, oy, oy[..., :1])
+    # Sorting by increasing atan2 winds counter-clockwise in x-y axes, so the signed area is
+    # >= 0 up to rounding. It can never exceed either polygon's area; the bound also zeroes
+    # the case of a polygon shrunk to a point, which every point passes as "inside".
+    area = _signed_area_xy(ox, oy).clamp(min=0)
+    area = torch.minimum(area, _signed_area_xy(ax, ay).abs())
+    area = torch.minimum(area, _signed_area_xy(bx, by).abs())
     return torch.where(count.squeeze(-1) >= 3, area, torch.zeros_like(area))
 
 
@@ -272,7 +284,11 @@ def hourglass_giou(pred: Tensor, truth: Tensor) -> Tensor:
 
 
 def _safe_half_angle(cos2: Tensor, sin2: Tensor) -> Tensor:
-    """``atan2(sin2, cos2) / 2`` whose gradient stays finite (zero) where both inputs vanish."""
+    """``atan2(sin2, cos2) / 2``, with angle 0 and zero gradient where both inputs vanish.
+
+    The guard makes that case explicit instead of relying on how a torch version differentiates
+    ``atan2`` at the origin.
+    """
     defined = cos2 * cos2 + sin2 * sin2 > _ANGLE_NORM_EPS
     safe_cos = torch.where(defined, cos2, torch.ones_like(cos2))
     safe_sin = torch.where(defined, sin2, torch.zeros_like(sin2))
@@ -289,9 +305,7 @@ def _check_maps(maps: Sequence[Tensor], name: str) -> None:
         raise InputError(f"{name} maps differ in shape: {[tuple(m.shape) for m in maps]}")
 
 
-def _pad_truth(
-    truth_rectangles: Sequence[Tensor], like: Tensor
-) -> tuple[Tensor, Tensor]:
+def _pad_truth(truth_rectangles: Sequence[Tensor], like: Tensor) -> tuple[Tensor, Tensor]:
     """Ground truth as ``[N, M, 5]`` plus a validity mask ``[N, M]``.
 
     Padding is a unit square at the origin rather than zeros, so that masked slots still give
@@ -301,23 +315,17 @@ def _pad_truth(
     rows = max(rows, 1)
     padded = like.new_ones((len(truth_rectangles), rows, 5))
     padded[..., 0:3] = 0.0
-    valid = torch.zeros(
-        (len(truth_rectangles), rows), dtype=torch.bool, device=like.device
-    )
+    valid = torch.zeros((len(truth_rectangles), rows), dtype=torch.bool, device=like.device)
     for index, rects in enumerate(truth_rectangles):
         if rects.dim() != 2 or rects.shape[-1] != 5:
-            raise InputError(
-                f"truth rectangles of image {index} must be [M, 5], got {tuple(rects.shape)}"
-            )
+            raise InputError(f"truth rectangles of image {index} must be [M, 5], got {tuple(rects.shape)}")
         count = int(rects.shape[0])
         padded[index, :count] = rects.detach().to(dtype=like.dtype, device=like.device)
         valid[index, :count] = True
     return padded, valid
 
 
-def _sample_predictions(
-    prediction: Sequence[Tensor], positive: Tensor, config: LossConfig
-) -> tuple[Tensor, Tensor]:
+def _sample_predictions(prediction: Sequence[Tensor], positive: Tensor, config: LossConfig) -> tuple[Tensor, Tensor]:
     """Predicted rectangles ``[N, K, 5]`` at up to K positive pixels per image, and their mask.
 
     The pixels are the positive-target pixels with the highest predicted quality. That choice
@@ -354,9 +362,7 @@ def _match_truth(pred: Tensor, truth: Tensor, truth_valid: Tensor) -> Tensor:
     """
     with torch.no_grad():
         distance = (pred[..., None, 0:2] - truth[:, None, :, 0:2]).square().sum(dim=-1)
-        distance = torch.where(
-            truth_valid[:, None, :], distance, torch.full_like(distance, math.inf)
-        )
+        distance = torch.where(truth_valid[:, None, :], distance, torch.full_like(distance, math.inf))
         shortlist_size = min(MATCH_SHORTLIST_SIZE, truth.shape[1])
         nearest, shortlist = torch.topk(-distance, shortlist_size, dim=-1)
         batch_index = torch.arange(truth.shape[0], device=truth.device)[:, None, None]
@@ -386,18 +392,12 @@ def aegdn_loss(
     _check_maps(targets, "targets")
     if prediction[0].shape != targets[0].shape:
         raise InputError(
-            f"prediction {tuple(prediction[0].shape)} and targets "
-            f"{tuple(targets[0].shape)} differ in shape"
+            f"prediction {tuple(prediction[0].shape)} and targets {tuple(targets[0].shape)} differ in shape"
         )
     if len(truth_rectangles) != prediction[0].shape[0]:
-        raise InputError(
-            f"{len(truth_rectangles)} truth rectangle sets for a batch of "
-            f"{prediction[0].shape[0]} images"
-        )
+        raise InputError(f"{len(truth_rectangles)} truth rectangle sets for a batch of {prediction[0].shape[0]} images")
 
-    quality, cos2, sin2, width = (
-        F.mse_loss(p, t) for p, t in zip(prediction, targets, strict=True)
-    )
+    quality, cos2, sin2, width = (torch.nn.functional.mse_loss(p, t) for p, t in zip(prediction, targets, strict=True))
     total = quality + cos2 + sin2 + width
     if not config.hourglass:
         giou = prediction[0].new_zeros(())

@@ -15,10 +15,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch import Tensor, nn
+
+from aegdn_core.modality import MODALITY_CHANNELS, Modality
 
 __all__ = [
     "AEGDN",
@@ -32,8 +34,6 @@ __all__ = [
 
 ARCHITECTURE_NAME = "AE-GDN"
 
-Modality = Literal["depth", "rgb", "rgbd"]
-MODALITY_CHANNELS: Mapping[str, int] = {"depth": 1, "rgb": 3, "rgbd": 4}
 
 # The encoder downsamples by 3 * 2 * 2 and the decoder upsamples by exactly 2 * 2 * 3 (the last
 # stage then trimmed by one pixel by the 2x2 heads) only when the side is a multiple of this.
@@ -73,7 +73,7 @@ class ModelConfig:
             )
         if not isinstance(self.attention, bool):
             # ValueError, not TypeError: configs arrive from JSON and callers catch one type.
-            raise ValueError(f"attention must be a bool, got {self.attention!r}")  # noqa: TRY004
+            raise ValueError(f"attention must be a bool, got {self.attention!r}")
         if (
             not _is_int(self.input_size)
             or self.input_size < INPUT_SIZE_MULTIPLE_PX

@@ -33,6 +33,9 @@ __all__ = [
 WIDTH_SCALE_PX = 150.0
 """The width map holds the opening divided by this many pixels (targets clip at 150 px)."""
 
+_HALF_PI_INSIDE_F32 = float(np.nextafter(np.float32(math.pi / 2), np.float32(0.0)))
+"""The largest float32 below pi/2."""
+
 
 @dataclass(frozen=True)
 class PostprocessConfig:
@@ -56,9 +59,7 @@ class PostprocessConfig:
             if not (math.isfinite(value) and value >= 0.0):
                 raise InputError(f"{name} must be finite and non-negative, got {value}")
         if self.min_peak_distance_px < 1:
-            raise InputError(
-                f"min_peak_distance_px must be at least 1, got {self.min_peak_distance_px}"
-            )
+            raise InputError(f"min_peak_distance_px must be at least 1, got {self.min_peak_distance_px}")
         if not math.isfinite(self.quality_threshold):
             raise InputError(f"quality_threshold must be finite, got {self.quality_threshold}")
         if self.max_grasps < 1:
@@ -119,8 +120,10 @@ def decode_maps(
     smoothed_cos = _smooth(maps["cos2"], config.angle_sigma_px)
     smoothed_sin = _smooth(maps["sin2"], config.angle_sigma_px)
     angle = np.arctan2(smoothed_sin, smoothed_cos) / 2.0
-    # arctan2 / 2 lies in [-pi/2, pi/2]; fold +pi/2 onto -pi/2, the same grasp axis.
+    # arctan2 / 2 lies in [-pi/2, pi/2]; fold +pi/2 onto -pi/2, the same grasp axis, then keep
+    # inside the range after rounding to float32 (float32(pi/2) is just above pi/2).
     angle = np.where(angle >= math.pi / 2, angle - math.pi, angle)
+    angle = np.clip(angle, -_HALF_PI_INSIDE_F32, _HALF_PI_INSIDE_F32)
     # A negative width output has no physical meaning; it is read as a closed gripper.
     opening = np.maximum(_smooth(maps["width"], config.width_sigma_px), 0.0) * config.width_scale_px
     return DecodedMaps(
@@ -190,10 +193,7 @@ def detect_grasps(
     because the crop and resize scale both axes alike. Without it, network-input pixels.
     """
     decoded = decode_maps(quality, cos2, sin2, width, config)
-    return [
-        _grasp_at(decoded, row, column, config, crop)
-        for row, column in _peak_pixels(decoded.quality, config)
-    ]
+    return [_grasp_at(decoded, row, column, config, crop) for row, column in _peak_pixels(decoded.quality, config)]
 
 
 def best_grasp(

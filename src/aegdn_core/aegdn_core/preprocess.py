@@ -12,7 +12,6 @@ and lengths between the original image and the network input.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
@@ -20,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from aegdn_core.errors import InputError
+from aegdn_core.modality import MODALITIES, MODALITY_CHANNELS
 
 __all__ = [
     "DEPTH_CLIP_M",
@@ -43,15 +43,11 @@ RGB_MAX_VALUE = 255.0
 INPAINT_RADIUS_PX = 1
 _INPAINT_BORDER_PX = 1
 
-_MODALITY_CHANNELS = {"depth": 1, "rgb": 3, "rgbd": 4}
-MODALITIES: tuple[str, ...] = tuple(_MODALITY_CHANNELS)
-"""Input modalities: ``depth`` (1 channel), ``rgb`` (3), ``rgbd`` (4, as depth, R, G, B)."""
-
 
 def channels_for_modality(modality: str) -> int:
     """Number of input channels of a modality."""
     try:
-        return _MODALITY_CHANNELS[modality]
+        return MODALITY_CHANNELS[modality]
     except KeyError as err:
         raise InputError(f"unknown modality {modality!r}; expected one of {MODALITIES}") from err
 
@@ -60,9 +56,7 @@ def _invalid_depth_mask(depth_m: NDArray[np.floating]) -> NDArray[np.bool_]:
     return ~np.isfinite(depth_m) | (depth_m <= 0)
 
 
-def _fit_plane(
-    depth: NDArray[np.float32], valid: NDArray[np.bool_]
-) -> NDArray[np.float64]:
+def _fit_plane(depth: NDArray[np.float32], valid: NDArray[np.bool_]) -> NDArray[np.float64]:
     """Least-squares plane ``a + b x + c y`` through the valid pixels, evaluated everywhere."""
     rows, columns = np.nonzero(valid)
     design = np.column_stack([np.ones(rows.size), columns, rows]).astype(np.float64)
@@ -99,12 +93,14 @@ def inpaint_depth(depth_m: NDArray[np.floating]) -> NDArray[np.float32]:
     if scale_m > 0.0:
         border = _INPAINT_BORDER_PX
         work = cv2.copyMakeBorder(
-            (residual_m / scale_m).astype(np.float32), border, border, border, border,
+            (residual_m / scale_m).astype(np.float32),
+            border,
+            border,
+            border,
+            border,
             cv2.BORDER_DEFAULT,
         )
-        mask = cv2.copyMakeBorder(
-            invalid.astype(np.uint8), border, border, border, border, cv2.BORDER_DEFAULT
-        )
+        mask = cv2.copyMakeBorder(invalid.astype(np.uint8), border, border, border, border, cv2.BORDER_DEFAULT)
         filled = cv2.inpaint(work, mask, INPAINT_RADIUS_PX, cv2.INPAINT_NS)
         residual_m = filled[border:-border, border:-border].astype(np.float64) * scale_m
     result[invalid] = (plane_m + residual_m)[invalid].astype(np.float32)
@@ -127,10 +123,7 @@ class CropResize:
 
     def __post_init__(self) -> None:
         if self.size_px <= 0 or self.output_size <= 0:
-            raise InputError(
-                f"crop size and output size must be positive, got {self.size_px} "
-                f"and {self.output_size}"
-            )
+            raise InputError(f"crop size and output size must be positive, got {self.size_px} and {self.output_size}")
         if self.x0 < 0 or self.y0 < 0:
             raise InputError(f"crop origin must be non-negative, got ({self.x0}, {self.y0})")
 
@@ -177,9 +170,7 @@ def center_crop(
     if image_height <= 0 or image_width <= 0:
         raise InputError(f"image size must be positive, got {image_width}x{image_height}")
     if not 0 < crop_size_px <= min(image_height, image_width):
-        raise InputError(
-            f"a {crop_size_px} px square crop cannot fit in a {image_width}x{image_height} image"
-        )
+        raise InputError(f"a {crop_size_px} px square crop cannot fit in a {image_width}x{image_height} image")
     x0 = (image_width - crop_size_px) // 2 + int(offset_xy[0])
     y0 = (image_height - crop_size_px) // 2 + int(offset_xy[1])
     return CropResize(
@@ -190,9 +181,7 @@ def center_crop(
     )
 
 
-def crop_from_roi(
-    x: int, y: int, width: int, height: int, output_size: int = NETWORK_INPUT_SIZE_PX
-) -> CropResize:
+def crop_from_roi(x: int, y: int, width: int, height: int, output_size: int = NETWORK_INPUT_SIZE_PX) -> CropResize:
     """The largest square centred in the region of interest ``(x, y, width, height)``."""
     if width <= 0 or height <= 0:
         raise InputError(f"region of interest must have a positive size, got {width}x{height}")
@@ -238,9 +227,7 @@ def _cut(image: NDArray[np.generic], crop: CropResize) -> NDArray[np.generic]:
 def _resize(window: NDArray[np.generic], output_size: int, interpolation: int) -> NDArray[np.generic]:
     if window.shape[0] == output_size:
         return window.copy()
-    return cv2.resize(
-        np.ascontiguousarray(window), (output_size, output_size), interpolation=interpolation
-    )
+    return cv2.resize(np.ascontiguousarray(window), (output_size, output_size), interpolation=interpolation)
 
 
 def prepare_input(
@@ -286,8 +273,7 @@ def prepare_input(
     height, width = sizes[0]
     if not crop.fits(height, width):
         raise InputError(
-            f"crop of {crop.size_px} px at ({crop.x0}, {crop.y0}) does not fit in the "
-            f"{width}x{height} image"
+            f"crop of {crop.size_px} px at ({crop.x0}, {crop.y0}) does not fit in the {width}x{height} image"
         )
 
     planes: list[NDArray[np.float32]] = []

@@ -6,8 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
 from aegdn_core.camera import (
     CAMERA_FRAME,
     CameraIntrinsics,
@@ -23,6 +21,7 @@ from aegdn_core.camera import (
 )
 from aegdn_core.errors import InputError
 from aegdn_core.grasp import DetectedGrasp, GraspRectangle
+from scipy.spatial.transform import Rotation
 
 INTRINSICS = CameraIntrinsics(fx=500.0, fy=520.0, cx=320.0, cy=240.0, width=640, height=480)
 
@@ -48,9 +47,7 @@ def test_intrinsics_from_k_reads_row_major_matrix() -> None:
     assert CameraIntrinsics.from_k(k, 640, 480) == INTRINSICS
 
 
-@pytest.mark.parametrize(
-    ("fx", "fy"), [(0.0, 500.0), (500.0, -1.0), (math.nan, 500.0), (500.0, math.inf)]
-)
+@pytest.mark.parametrize(("fx", "fy"), [(0.0, 500.0), (500.0, -1.0), (math.nan, 500.0), (500.0, math.inf)])
 def test_intrinsics_from_k_rejects_unusable_focal_lengths(fx: float, fy: float) -> None:
     k = [fx, 0.0, 320.0, 0.0, fy, 240.0, 0.0, 0.0, 1.0]
     with pytest.raises(InputError, match=r"camera f[xy] must be finite and positive"):
@@ -112,9 +109,7 @@ def test_deproject_follows_the_pinhole_model() -> None:
 
 @pytest.mark.parametrize(("x", "y", "depth"), [(0.0, 0.0, 0.3), (320.0, 240.0, 1.0), (600.5, 17.25, 2.5)])
 def test_deproject_then_project_returns_the_pixel(x: float, y: float, depth: float) -> None:
-    assert project_point(INTRINSICS, deproject_pixel(INTRINSICS, x, y, depth)) == pytest.approx(
-        (x, y)
-    )
+    assert project_point(INTRINSICS, deproject_pixel(INTRINSICS, x, y, depth)) == pytest.approx((x, y))
 
 
 @pytest.mark.parametrize("depth", [0.0, -0.2, math.nan, math.inf])
@@ -165,9 +160,7 @@ def test_top_down_grasp_at_principal_point_lies_directly_below_the_camera() -> N
     np.testing.assert_allclose(base_pose.position_m, [0.3, 0.1, 0.0], atol=1e-12)
     # Approach points down; the angle-0 grasp closes along camera +x, i.e. base -y here.
     np.testing.assert_allclose(base_pose.T_frame_grasp[:3, 2], [0.0, 0.0, -1.0], atol=1e-12)
-    np.testing.assert_allclose(
-        base_pose.T_frame_grasp[:3, 1], R_BASE_CAMERA @ [1.0, 0.0, 0.0], atol=1e-12
-    )
+    np.testing.assert_allclose(base_pose.T_frame_grasp[:3, 1], R_BASE_CAMERA @ [1.0, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(base_pose.T_frame_grasp[:3, 1], [0.0, -1.0, 0.0], atol=1e-12)
     assert_proper_rotation(base_pose.T_frame_grasp[:3, :3])
     assert base_pose.opening_m == camera_pose.opening_m
@@ -275,3 +268,8 @@ def test_interpolation_rejects_non_increasing_times() -> None:
 def test_interpolation_rejects_malformed_matrix() -> None:
     with pytest.raises(InputError, match="T_b must be a 4x4 matrix"):
         interpolate_transform(np.eye(4), 0.0, np.eye(3), 1.0, 0.5)
+
+
+def test_grasp_pose_rejects_a_matrix_that_is_not_4x4() -> None:
+    with pytest.raises(InputError, match="T_frame_grasp must be a 4x4 matrix"):
+        GraspPose(np.eye(3), 0.1, 0.05, 0.5, "base")

@@ -8,8 +8,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from PIL import Image
-
 from aegdn_core.datasets import (
     CornellDataset,
     GraspDataset,
@@ -19,6 +17,7 @@ from aegdn_core.datasets import (
     read_rgb_image,
 )
 from aegdn_core.errors import DatasetError
+from PIL import Image
 
 REAL_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real"
 REAL_CORNELL = REAL_DATA / "cornell"
@@ -83,7 +82,7 @@ def test_crlf_and_lf_files_give_the_same_rectangles(tmp_path: Path) -> None:
 
 
 def test_rectangle_with_a_nan_corner_is_skipped(tmp_path: Path) -> None:
-    lines = corner_lines(SQUARE_CORNERS) + ["NaN NaN", "1 2", "3 4", "5 NaN"] + corner_lines(SQUARE_CORNERS)
+    lines = [*corner_lines(SQUARE_CORNERS), "NaN NaN", "1 2", "3 4", "5 NaN", *corner_lines(SQUARE_CORNERS)]
     path = tmp_path / "nan.txt"
     path.write_text("\n".join(lines))
     assert len(read_cornell_rectangles(path)) == 2
@@ -91,7 +90,7 @@ def test_rectangle_with_a_nan_corner_is_skipped(tmp_path: Path) -> None:
 
 def test_truncated_last_rectangle_is_an_error(tmp_path: Path) -> None:
     path = tmp_path / "short.txt"
-    path.write_text("\n".join(corner_lines(SQUARE_CORNERS) + ["1 2", "3 4"]))
+    path.write_text("\n".join([*corner_lines(SQUARE_CORNERS), "1 2", "3 4"]))
     with pytest.raises(DatasetError, match="6 corners is not a multiple of 4"):
         read_cornell_rectangles(path)
 
@@ -140,7 +139,7 @@ def test_object_ids_given_by_the_caller_replace_the_folder_groups(tmp_path: Path
 
 def test_object_ids_missing_a_sample_is_an_error(tmp_path: Path) -> None:
     write_sample(tmp_path / "01", "pcd0100", SQUARE_CORNERS)
-    with pytest.raises(DatasetError, match="no entry for 1 samples, e.g. pcd0100"):
+    with pytest.raises(DatasetError, match=r"no entry for 1 samples, e\.g\. pcd0100"):
         CornellDataset(tmp_path, object_ids={"pcd0999": "mug"})
 
 
@@ -160,7 +159,7 @@ def test_missing_depth_image_is_named_when_the_dataset_opens(tmp_path: Path) -> 
 
 def test_root_without_samples_is_an_error(tmp_path: Path) -> None:
     (tmp_path / "01").mkdir()
-    with pytest.raises(DatasetError, match="no pcdXXXXcpos.txt files"):
+    with pytest.raises(DatasetError, match=r"no pcdXXXXcpos\.txt files"):
         CornellDataset(tmp_path)
 
 

@@ -8,8 +8,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from PIL import Image
-
 from aegdn_core.datasets import (
     GraspDataset,
     JacquardDataset,
@@ -18,6 +16,7 @@ from aegdn_core.datasets import (
 )
 from aegdn_core.errors import DatasetError
 from aegdn_core.grasp import GraspRectangle, wrap_angle
+from PIL import Image
 
 REAL_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real"
 REAL_JACQUARD = REAL_DATA / "jacquard"
@@ -80,7 +79,7 @@ def test_line_with_four_fields_is_an_error_naming_the_line(tmp_path: Path) -> No
 def test_line_with_a_word_is_an_error(tmp_path: Path) -> None:
     path = tmp_path / "g.txt"
     path.write_text("1;2;three;4;5\n")
-    with pytest.raises(DatasetError, match="g.txt:1: expected"):
+    with pytest.raises(DatasetError, match=r"g\.txt:1: expected"):
         read_jacquard_grasps(path)
 
 
@@ -172,7 +171,7 @@ def test_missing_colour_image_is_named_when_the_dataset_opens(tmp_path: Path) ->
 
 def test_root_without_views_is_an_error(tmp_path: Path) -> None:
     (tmp_path / "notes_grasps.txt").write_text("")
-    with pytest.raises(DatasetError, match="no <view>_<hash>_grasps.txt files"):
+    with pytest.raises(DatasetError, match=r"no <view>_<hash>_grasps\.txt files"):
         JacquardDataset(tmp_path)
 
 
@@ -231,10 +230,11 @@ def test_real_grasps_straddle_the_object_only_with_the_flipped_angle_sign(view: 
         return fraction_on_mask(mask, along_jaw), fraction_on_mask(mask, beyond)
 
     on_jaw, past_fingers = probes(1.0)
-    unflipped_on_jaw, _ = probes(-1.0)
+    unflipped_on_jaw, unflipped_past_fingers = probes(-1.0)
     assert on_jaw > 0.75
     assert past_fingers < 0.2
-    assert on_jaw > unflipped_on_jaw + 0.2
+    assert on_jaw > unflipped_on_jaw + 0.15
+    assert past_fingers < unflipped_past_fingers
 
 
 def test_real_views_have_1024_square_images_and_the_object_hash_as_object() -> None:

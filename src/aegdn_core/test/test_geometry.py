@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import pytest
-
 from aegdn_core.errors import InputError
 from aegdn_core.geometry import (
     JACCARD_THRESHOLDS,
@@ -28,9 +27,7 @@ def test_polygon_area_is_opening_times_jaw() -> None:
 
 
 def test_polygon_of_angle_zero_rectangle_has_the_expected_bounds() -> None:
-    assert rectangle_polygon(axis_aligned(10.0, 20.0, 30.0, 40.0)).bounds == pytest.approx(
-        (10.0, 20.0, 40.0, 60.0)
-    )
+    assert rectangle_polygon(axis_aligned(10.0, 20.0, 30.0, 40.0)).bounds == pytest.approx((10.0, 20.0, 40.0, 60.0))
 
 
 def test_iou_of_identical_rectangles_is_one() -> None:

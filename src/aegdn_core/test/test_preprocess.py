@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 from aegdn_core.errors import InputError
 from aegdn_core.preprocess import (
     MODALITIES,
@@ -299,3 +298,8 @@ def test_prepare_input_rejects_depth_without_any_valid_pixel() -> None:
     depth = np.full((100, 100), math.nan, dtype=np.float32)
     with pytest.raises(InputError, match="no valid pixel"):
         prepare_input(None, depth, CropResize(0, 0, 100), "depth")
+
+
+def test_modalities_agree_with_the_model() -> None:
+    model = pytest.importorskip("aegdn_core.model")
+    assert dict(model.MODALITY_CHANNELS) == {name: channels_for_modality(name) for name in MODALITIES}

@@ -35,6 +35,8 @@ DEFAULT_ZOOM_RANGE: tuple[float, float] = (0.5, 1.0)
 
 QUARTER_TURN_RAD = math.pi / 2
 QUARTER_TURNS_PER_TURN = 4
+# cos(pi / 2) is 6e-17, not 0: entries below this are rounding residue of an exact quarter turn.
+_ROUNDING_RESIDUE = 1e-12
 
 
 def _forward_matrix(shape_hw: tuple[int, int], rotation_rad: float, zoom: float) -> NDArray[np.float64]:
@@ -44,8 +46,8 @@ def _forward_matrix(shape_hw: tuple[int, int], rotation_rad: float, zoom: float)
     cos, sin = math.cos(rotation_rad), math.sin(rotation_rad)
     # Counter-clockwise on screen, with y pointing down.
     linear = np.array([[cos, sin], [-sin, cos]]) / zoom
-    # Exact quarter turns must move pixels onto pixels, not onto neighbours 1e-16 away.
-    linear = np.where(np.abs(linear) < 1e-12, 0.0, linear)
+    # Exact quarter turns must move pixels onto pixels, not onto points a hair beside them.
+    linear = np.where(np.abs(linear) < _ROUNDING_RESIDUE, 0.0, linear)
     return np.hstack([linear, (centre - linear @ centre)[:, None]])
 
 

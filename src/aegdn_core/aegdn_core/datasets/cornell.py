@@ -57,8 +57,7 @@ def read_cornell_rectangles(path: str | os.PathLike[str]) -> list[GraspRectangle
         corners.append((x, y))
     if len(corners) % CORNERS_PER_RECTANGLE:
         raise DatasetError(
-            f"{file}: {len(corners)} corners is not a multiple of {CORNERS_PER_RECTANGLE} "
-            "(truncated last rectangle)"
+            f"{file}: {len(corners)} corners is not a multiple of {CORNERS_PER_RECTANGLE} (truncated last rectangle)"
         )
     rectangles: list[GraspRectangle] = []
     for start in range(0, len(corners), CORNERS_PER_RECTANGLE):

@@ -44,9 +44,7 @@ def _test_count(n_items: int, test_fraction: float, what: str) -> int:
     return n_test
 
 
-def image_wise_split(
-    n_samples: int, test_fraction: float = DEFAULT_TEST_FRACTION, seed: int = 0
-) -> Split:
+def image_wise_split(n_samples: int, test_fraction: float = DEFAULT_TEST_FRACTION, seed: int = 0) -> Split:
     """Random split over samples: a seeded permutation, its first part the test set."""
     n_test = _test_count(n_samples, test_fraction, "samples")
     order = np.random.default_rng(seed).permutation(n_samples)
@@ -56,9 +54,7 @@ def image_wise_split(
     )
 
 
-def object_wise_split(
-    object_ids: Sequence[str], test_fraction: float = DEFAULT_TEST_FRACTION, seed: int = 0
-) -> Split:
+def object_wise_split(object_ids: Sequence[str], test_fraction: float = DEFAULT_TEST_FRACTION, seed: int = 0) -> Split:
     """Split by object: a seeded shuffle of the distinct objects, its first part the test objects.
 
     ``object_ids`` gives the object of each sample. ``test_fraction`` is a fraction of the objects,

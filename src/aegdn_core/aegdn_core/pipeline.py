@@ -1,0 +1,201 @@
+"""The detection pipeline from an aligned RGB-D frame to ranked 6-DoF grasps: one place for it.
+
+The ROS detector node, offline bag detection and ``aegdn predict`` all call :meth:`GraspDetector.detect`,
+so a grasp found live is the grasp found offline. Stages: crop and prepare the input (the training
+function), run the network, find peaks in the maps, read each peak's depth robustly, deproject into
+the camera frame, and express it in the base frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from aegdn_core.camera import (
+    CAMERA_FRAME,
+    DEFAULT_DEPTH_RADIUS_PX,
+    CameraIntrinsics,
+    GraspPose,
+    grasp_pose_in_camera,
+    robust_depth_m,
+    transform_grasp,
+)
+from aegdn_core.checkpoint import load_checkpoint
+from aegdn_core.errors import InputError
+from aegdn_core.grasp import DetectedGrasp
+from aegdn_core.model import AEGDN, ModelConfig
+from aegdn_core.postprocess import PostprocessConfig, decode_maps, detect_grasps
+from aegdn_core.preprocess import CropResize, center_crop, crop_from_roi, prepare_input
+
+__all__ = ["Detection", "DetectorConfig", "GraspCandidate", "GraspDetector", "default_weights_path"]
+
+_LOG = logging.getLogger(__name__)
+
+_SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "aegdn_rgbd_synthetic.safetensors"
+
+
+def default_weights_path() -> Path:
+    """The weights we train and ship with the package."""
+    return _SHIPPED_WEIGHTS
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Where to look in the frame and how to turn maps into grasps.
+
+    ``crop_size_px`` 0 takes the largest centred square; ``roi_xywh`` (x, y, width, height), when
+    given, overrides the centred crop with the largest square centred in that region.
+    """
+
+    crop_size_px: int = 0
+    crop_offset_xy: tuple[int, int] = (0, 0)
+    roi_xywh: tuple[int, int, int, int] | None = None
+    depth_radius_px: int = DEFAULT_DEPTH_RADIUS_PX
+    postprocess: PostprocessConfig = field(default_factory=PostprocessConfig)
+
+    def __post_init__(self) -> None:
+        if self.crop_size_px < 0:
+            raise InputError(f"crop_size_px must be >= 0 (0 = largest square), got {self.crop_size_px}")
+        if self.depth_radius_px < 0:
+            raise InputError(f"depth_radius_px must be >= 0, got {self.depth_radius_px}")
+
+    def crop_for(self, height: int, width: int, output_size: int) -> CropResize:
+        """The crop of an image of this size, checked to fit."""
+        if self.roi_xywh is not None:
+            crop = crop_from_roi(*self.roi_xywh, output_size=output_size)
+            if not crop.fits(height, width):
+                raise InputError(f"region of interest {self.roi_xywh} does not fit in the {width}x{height} image")
+            return crop
+        size = self.crop_size_px or min(height, width)
+        return center_crop(height, width, size, output_size, self.crop_offset_xy)
+
+
+@dataclass(frozen=True)
+class GraspCandidate:
+    """A grasp found in the image and, where its depth is valid, its poses in the camera and base frames."""
+
+    image: DetectedGrasp
+    depth_m: float
+    in_camera: GraspPose | None
+    in_base: GraspPose | None
+    rejection: str = ""
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Everything one frame gave: candidates best first, the quality map and the timings."""
+
+    candidates: tuple[GraspCandidate, ...]
+    quality_map: NDArray[np.float32]
+    crop: CropResize
+    preprocess_s: float
+    inference_s: float
+    postprocess_s: float
+
+    @property
+    def valid(self) -> tuple[GraspCandidate, ...]:
+        """Candidates with a usable depth and a 3-D pose, best first."""
+        return tuple(c for c in self.candidates if c.in_camera is not None)
+
+
+class GraspDetector:
+    """AE-GDN plus pre- and post-processing; owns the model and the device it runs on."""
+
+    def __init__(
+        self,
+        model: AEGDN,
+        model_config: ModelConfig,
+        config: DetectorConfig | None = None,
+        device: str = "cpu",
+    ) -> None:
+        self.model_config = model_config
+        self.config = config or DetectorConfig()
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+
+    @classmethod
+    def from_checkpoint(
+        cls, weights: str | Path | None = None, config: DetectorConfig | None = None, device: str = "cpu"
+    ) -> GraspDetector:
+        """A detector with the weights of a checkpoint in our safe format (default: the shipped ones)."""
+        loaded = load_checkpoint(Path(weights) if weights else default_weights_path(), device="cpu")
+        return cls(loaded.model, loaded.config, config, device)
+
+    def predict_maps(self, network_input: NDArray[np.float32]) -> tuple[NDArray[np.float32], ...]:
+        """The four raw output maps ``[S, S]`` (quality, cos 2θ, sin 2θ, width) of one ``[C, S, S]`` input."""
+        batch = torch.from_numpy(np.ascontiguousarray(network_input))[None].to(self.device)
+        with torch.inference_mode():
+            outputs = self.model(batch)
+        return tuple(o[0, 0].float().cpu().numpy() for o in outputs)
+
+    def detect(
+        self,
+        rgb: NDArray[np.uint8] | None,
+        depth_m: NDArray[np.floating],
+        intrinsics: CameraIntrinsics,
+        T_base_camera: NDArray[np.floating] | None = None,
+        base_frame: str = "base",
+        camera_frame: str = CAMERA_FRAME,
+    ) -> Detection:
+        """Ranked grasps of one aligned frame; raises :class:`InputError` for a frame that cannot be used.
+
+        ``rgb`` ``[H, W, 3]`` uint8 RGB (may be None for a depth-only model), ``depth_m`` ``[H, W]``
+        metres with NaN or 0 where invalid, ``T_base_camera`` ``[4, 4]`` the optical frame's pose in
+        the base frame at the image's time (None: poses stay in the camera frame).
+        """
+        depth = np.asarray(depth_m)
+        if depth.ndim != 2:
+            raise InputError(f"depth image must be [H, W], got shape {depth.shape}")
+        if not np.any(np.isfinite(depth) & (depth > 0)):
+            raise InputError("depth image has no valid pixel (all NaN, zero or negative)")
+        height, width = depth.shape
+        if (intrinsics.width, intrinsics.height) != (width, height):
+            raise InputError(
+                f"camera info is for {intrinsics.width}x{intrinsics.height} but the depth image is {width}x{height}"
+            )
+        started = time.perf_counter()
+        crop = self.config.crop_for(height, width, self.model_config.input_size)
+        network_input = prepare_input(rgb, depth, crop, self.model_config.modality)
+        prepared = time.perf_counter()
+        maps = self.predict_maps(network_input)
+        inferred = time.perf_counter()
+        grasps = detect_grasps(*maps, config=self.config.postprocess, crop=crop)
+        candidates = tuple(self._locate(g, depth, intrinsics, T_base_camera, base_frame, camera_frame) for g in grasps)
+        quality_map = decode_maps(*maps, config=self.config.postprocess).quality
+        finished = time.perf_counter()
+        return Detection(
+            candidates=candidates,
+            quality_map=quality_map,
+            crop=crop,
+            preprocess_s=prepared - started,
+            inference_s=inferred - prepared,
+            postprocess_s=finished - inferred,
+        )
+
+    def _locate(
+        self,
+        grasp: DetectedGrasp,
+        depth_m: NDArray[np.floating],
+        intrinsics: CameraIntrinsics,
+        T_base_camera: NDArray[np.floating] | None,
+        base_frame: str,
+        camera_frame: str,
+    ) -> GraspCandidate:
+        rect = grasp.rectangle
+        z = robust_depth_m(depth_m, rect.center_x, rect.center_y, self.config.depth_radius_px)
+        if not math.isfinite(z):
+            reason = (
+                f"no valid depth within {self.config.depth_radius_px} px of pixel "
+                f"({rect.center_x:.0f}, {rect.center_y:.0f})"
+            )
+            return GraspCandidate(grasp, z, None, None, reason)
+        in_camera = grasp_pose_in_camera(grasp, z, intrinsics, frame=camera_frame)
+        in_base = None if T_base_camera is None else transform_grasp(T_base_camera, in_camera, base_frame)
+        return GraspCandidate(grasp, z, in_camera, in_base)

@@ -1,0 +1,34 @@
+"""Headless pybullet simulator of the grasp loop: a Franka Panda with a wrist camera, objects, grasps.
+
+No ROS here: a bridge node wraps these classes. Modules:
+- ``config``: :class:`SimConfig`, every physics/render/task setting with its unit;
+- ``objects``: the ``pybullet_data`` object catalogue and its train/test split;
+- ``camera_rig``: the hand → camera mount ``T_HAND_CAMERA``, intrinsics, pybullet matrices, depth;
+- ``frames``: pose maths and the grasp-pose → hand-pose mapping;
+- ``arm``: Panda IK and motion primitives; ``scene``: table and objects;
+- ``world``: :class:`SimWorld`, which puts them together; ``records``: what it returns.
+"""
+
+from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
+from grasp_sim_bridge.config import SimConfig
+from grasp_sim_bridge.frames import FINGERTIP_CENTRE_IN_HAND_M, hand_pose_from_grasp_pose, top_down_grasp_pose
+from grasp_sim_bridge.objects import ObjectSpec, object_by_name, train_objects
+from grasp_sim_bridge.records import Frame, GraspOutcome, MotionResult, SceneInfo
+from grasp_sim_bridge.world import SimWorld, observation_hand_pose
+
+__all__ = [
+    "FINGERTIP_CENTRE_IN_HAND_M",
+    "T_HAND_CAMERA",
+    "Frame",
+    "GraspOutcome",
+    "MotionResult",
+    "ObjectSpec",
+    "SceneInfo",
+    "SimConfig",
+    "SimWorld",
+    "hand_pose_from_grasp_pose",
+    "object_by_name",
+    "observation_hand_pose",
+    "top_down_grasp_pose",
+    "train_objects",
+]
