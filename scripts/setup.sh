@@ -45,6 +45,7 @@ fi
 export AMENT_PREFIX_PATH="$VENV"
 export VIRTUAL_ENV="$VENV"
 export PATH="$VENV/bin:$PATH"
+mkdir -p "$ROOT/log"
 log "building the workspace with colcon"
 cd "$ROOT"
 colcon --log-base "$ROOT/log/colcon" build --symlink-install --base-paths src \

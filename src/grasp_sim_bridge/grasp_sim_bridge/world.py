@@ -50,6 +50,7 @@ _LOG = logging.getLogger(__name__)
 _PANDA_URDF = "franka_panda/panda.urdf"
 _MOTION_TIMEOUT_S = 5.0
 _LIGHT_DISTANCE_M = 3.0
+_TINY_PIXEL_SHIFT_PX = (0.5, -0.5)
 _POSE_STREAM = 0
 _OBJECT_STREAM = 1
 _APPEARANCE_STREAM = 2
@@ -111,8 +112,14 @@ class SimWorld:
         self._K = intrinsics_from_fov(
             self._config.image_width_px, self._config.image_height_px, self._config.vertical_fov_deg
         )
+        render_K = self._K.copy()
+        if self._renderer_name == "tiny":
+            # The tiny rasteriser samples half a pixel off the centres (measured: +0.5 px in u,
+            # −0.5 px in v); moving the principal point the other way lands pixels on K.
+            render_K[0, 2] -= _TINY_PIXEL_SHIFT_PX[0]
+            render_K[1, 2] -= _TINY_PIXEL_SHIFT_PX[1]
         self._projection = projection_matrix_from_intrinsics(
-            self._K, self._config.image_width_px, self._config.image_height_px,
+            render_K, self._config.image_width_px, self._config.image_height_px,
             self._config.near_clip_m, self._config.far_clip_m,
         )
 
