@@ -11,12 +11,14 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Grasp.msg"
   "msg/GraspArray.msg"
   "msg/GraspOutcome.msg"
+  "msg/PickAttempt.msg"
   "srv/Detect.srv"
   "srv/MoveHand.srv"
   "srv/SetGripper.srv"
   "srv/ResetScene.srv"
   "srv/GetGraspOutcome.srv"
   "srv/ExecuteGrasp.srv"
+  "srv/PickObjects.srv"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs
 )
 

@@ -9,6 +9,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", ["config/detector.yaml"]),
+        (f"share/{PACKAGE}/launch", ["launch/detector.launch.py"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -17,5 +19,10 @@ setup(
     description="See package.xml.",
     license="Apache-2.0",
     extras_require={"test": ["pytest"]},
-    entry_points={"console_scripts": []},
+    entry_points={
+        "console_scripts": [
+            f"detector = {PACKAGE}.detector:main",
+            f"executor = {PACKAGE}.executor:main",
+        ]
+    },
 )

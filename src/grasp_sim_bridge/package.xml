@@ -9,6 +9,7 @@
 
   <exec_depend>aegdn_core</exec_depend>
   <exec_depend>aegdn_interfaces</exec_depend>
+  <exec_depend>aegdn_ros</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
@@ -16,6 +17,9 @@
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-pybullet</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -9,6 +9,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/launch", ["launch/grasp_loop.launch.py"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -17,5 +18,10 @@ setup(
     description="See package.xml.",
     license="Apache-2.0",
     extras_require={"test": ["pytest"]},
-    entry_points={"console_scripts": []},
+    entry_points={
+        "console_scripts": [
+            f"bridge = {PACKAGE}.bridge:main",
+            f"trials = {PACKAGE}.trials:main",
+        ]
+    },
 )

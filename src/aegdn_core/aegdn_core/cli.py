@@ -1,4 +1,4 @@
-"""The ``aegdn`` command: model summary (and, as they land, training, evaluation, prediction, benchmarks).
+"""The ``aegdn`` command: model summary, training, evaluation, prediction and benchmarks.
 
 Each sub-command is a small function that parses its arguments into the core's typed configs and calls
 the library; nothing algorithmic lives here.
@@ -60,6 +60,32 @@ def _model_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _benchmark(args: argparse.Namespace) -> int:
+    from aegdn_core.benchmark import BenchmarkConfig, format_table, parse_backend_list, run_benchmark
+
+    try:
+        config = BenchmarkConfig(
+            input_size=args.input_size,
+            dense_layers=args.dense_layers,
+            threads=args.threads,
+            warmup=args.warmup,
+            repeats=args.repeats,
+            scenes=args.scenes,
+            device=args.device,
+            backends=parse_backend_list(args.backends),
+            peers=args.peers,
+            weights=args.weights,
+            seed=args.seed,
+            progress=not args.json and sys.stderr.isatty() and args.progress,
+        )
+    except ValueError as err:
+        print(f"aegdn benchmark: {err}", file=sys.stderr)
+        return 2
+    result = run_benchmark(config)
+    print(json.dumps(result.to_dict()) if args.json else format_table(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(prog="aegdn", description="AE-GDN grasp detection tools")
@@ -70,6 +96,30 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_arguments(info)
     info.add_argument("--json", action="store_true", help="print one JSON object")
     info.set_defaults(handler=_model_info)
+
+    bench = commands.add_parser(
+        "benchmark", help="model forward time per inference backend and precision, checked against eager fp32"
+    )
+    bench.add_argument("--input-size", type=int, default=300, help="square network input, pixels")
+    bench.add_argument("--dense-layers", type=int, default=18, help="AE-GDN bottleneck layers L (random weights)")
+    bench.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    bench.add_argument("--warmup", type=int, default=5, help="untimed rounds first")
+    bench.add_argument("--repeats", type=int, default=30, help="timed rounds; medians and p95 over these")
+    bench.add_argument("--scenes", type=int, default=100, help="synthetic scenes for the agreement check")
+    bench.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    bench.add_argument(
+        "--backends", default="all", help="comma list of <backend>-<precision> (e.g. fused-bf16), or 'all'"
+    )
+    bench.add_argument("--peers", action=argparse.BooleanOptionalAction, default=True, help="GG-CNN, GR-ConvNet")
+    bench.add_argument("--weights", default=None, help="AE-GDN checkpoint (default: the shipped one, if present)")
+    bench.add_argument("--seed", type=int, default=0, help="seed of the scenes and random networks")
+    bench.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="progress bar")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.set_defaults(handler=_benchmark)
+
+    from aegdn_core import cli_tasks
+
+    cli_tasks.register(commands)
     return parser
 
 

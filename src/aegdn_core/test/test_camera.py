@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from aegdn_core.camera import (
     CAMERA_FRAME,
     CameraIntrinsics,
@@ -21,7 +23,6 @@ from aegdn_core.camera import (
 )
 from aegdn_core.errors import InputError
 from aegdn_core.grasp import DetectedGrasp, GraspRectangle
-from scipy.spatial.transform import Rotation
 
 INTRINSICS = CameraIntrinsics(fx=500.0, fy=520.0, cx=320.0, cy=240.0, width=640, height=480)
 

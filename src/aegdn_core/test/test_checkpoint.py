@@ -8,10 +8,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
+
 from aegdn_core.checkpoint import LoadedCheckpoint, load_checkpoint, save_checkpoint
 from aegdn_core.errors import CheckpointError
 from aegdn_core.model import AEGDN, ModelConfig, build_model
-from safetensors.torch import load_file, save_file
 
 SMALL_CONFIG = ModelConfig(
     modality="rgbd", dense_layers=2, attention=True, input_size=24
@@ -204,7 +205,7 @@ def test_invalid_config_values_are_refused(tmp_path: Path) -> None:
     save_checkpoint(good, _trained_looking_model(), SMALL_CONFIG)
     broken = {**SMALL_CONFIG.to_dict(), "dense_layers": 0}
     _rewrite_header(good, bad, model_config=json.dumps(broken))
-    with pytest.raises(CheckpointError, match="invalid model config.*dense_layers"):
+    with pytest.raises(CheckpointError, match=r"invalid model config.*dense_layers"):
         load_checkpoint(bad)
 
 
@@ -238,7 +239,7 @@ def test_state_dict_of_another_modality_is_refused_by_shape(tmp_path: Path) -> N
     depth = ModelConfig(modality="depth", dense_layers=2, input_size=24)
     path = tmp_path / "wrong-modality.pt"
     torch.save(_torch_payload(build_model(depth), SMALL_CONFIG), path)
-    with pytest.raises(CheckpointError, match="size mismatch for enc1.conv.weight"):
+    with pytest.raises(CheckpointError, match=r"size mismatch for enc1\.conv\.weight"):
         load_checkpoint(path)
 
 
@@ -331,6 +332,6 @@ def test_read_failure_is_translated(
 
     monkeypatch.setattr(Path, "open", refuse)
     with pytest.raises(
-        CheckpointError, match="cannot read checkpoint.*permission denied"
+        CheckpointError, match=r"cannot read checkpoint.*permission denied"
     ):
         load_checkpoint(path)

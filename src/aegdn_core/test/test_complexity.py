@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import pytest
+from torch import nn
+
 from aegdn_core.complexity import ModelSummary, count_macs, count_parameters, summarize
 from aegdn_core.model import ModelConfig, build_model
-from torch import nn
 
 
 def test_conv2d_macs_are_output_elements_times_kernel_volume() -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from aegdn_core.datasets import CornellDataset, GraspSample, random_rotate_zoom, rotate_zoom
 from aegdn_core.grasp import GraspRectangle, rectangle_corners, rectangle_from_corners, wrap_angle
 

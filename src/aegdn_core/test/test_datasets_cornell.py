@@ -8,6 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
+
 from aegdn_core.datasets import (
     CornellDataset,
     GraspDataset,
@@ -17,7 +19,6 @@ from aegdn_core.datasets import (
     read_rgb_image,
 )
 from aegdn_core.errors import DatasetError
-from PIL import Image
 
 REAL_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real"
 REAL_CORNELL = REAL_DATA / "cornell"

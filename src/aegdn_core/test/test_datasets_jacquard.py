@@ -8,6 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
+
 from aegdn_core.datasets import (
     GraspDataset,
     JacquardDataset,
@@ -16,7 +18,6 @@ from aegdn_core.datasets import (
 )
 from aegdn_core.errors import DatasetError
 from aegdn_core.grasp import GraspRectangle, wrap_angle
-from PIL import Image
 
 REAL_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real"
 REAL_JACQUARD = REAL_DATA / "jacquard"

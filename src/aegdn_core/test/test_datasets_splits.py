@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from aegdn_core.datasets import Split, image_wise_split, object_wise_split
 
 CORNELL_IMAGES = 885

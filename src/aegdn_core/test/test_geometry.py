@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+
 from aegdn_core.errors import InputError
 from aegdn_core.geometry import (
     JACCARD_THRESHOLDS,

@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from shapely.geometry import Polygon
+
 from aegdn_core.errors import InputError
 from aegdn_core.grasp import GraspRectangle, rectangle_corners
 from aegdn_core.loss import (
@@ -21,7 +23,6 @@ from aegdn_core.loss import (
     rectangle_vertices,
 )
 from aegdn_core.targets import WIDTH_SCALE_PX, make_targets
-from shapely.geometry import Polygon
 
 PAIRS = 300
 AREA_TOL_PX2 = 1e-4

@@ -6,6 +6,7 @@ from typing import get_args
 
 import pytest
 import torch
+
 from aegdn_core.model import (
     AEGDN,
     INPUT_SIZE_MULTIPLE_PX,

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from scipy.ndimage import gaussian_filter
+
 from aegdn_core.errors import InputError
 from aegdn_core.geometry import angle_difference_rad
 from aegdn_core.postprocess import (
@@ -17,7 +19,6 @@ from aegdn_core.postprocess import (
     detect_grasps,
 )
 from aegdn_core.preprocess import CropResize
-from scipy.ndimage import gaussian_filter
 
 SIZE_PX = 100
 CONFIG = PostprocessConfig()

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from aegdn_core.errors import InputError
 from aegdn_core.preprocess import (
     MODALITIES,

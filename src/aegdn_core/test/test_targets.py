@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from aegdn_core.errors import InputError
 from aegdn_core.grasp import GraspRectangle
 from aegdn_core.targets import WIDTH_SCALE_PX, GraspTargets, make_targets

@@ -8,3 +8,4 @@ float32 hold_time_s
 bool in_contact           # object touched both fingers at the end of the hold
 float32 finger_width_m    # final opening of the fingers
 string message
+string target_name        # the object nearest the fingertips when they closed (ground truth), empty if none

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-__all__ = ["REQUIRED_DISCOVERY_RANGE", "pytest_sessionstart", "pytest_sessionfinish"]
+__all__ = ["REQUIRED_DISCOVERY_RANGE", "pytest_sessionfinish", "pytest_sessionstart"]
 
 REQUIRED_DISCOVERY_RANGE = "LOCALHOST"
 _SHM_DIR = Path("/dev/shm")

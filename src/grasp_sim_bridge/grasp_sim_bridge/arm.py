@@ -146,7 +146,9 @@ class PandaArm:
         position, quaternion = pose_from_transform(target)
         saved = self._client.getJointStates(self._robot, self._movable)
         q = self.arm_positions() if seed_rad is None else np.asarray(seed_rad, dtype=np.float64)
-        finger_positions = [state[0] for joint, state in zip(self._movable, saved, strict=True) if joint in self._fingers]
+        finger_positions = [
+            state[0] for joint, state in zip(self._movable, saved, strict=True) if joint in self._fingers
+        ]
         lower = [*self._lower, 0.0, 0.0]
         upper = [*self._upper, PANDA_MAX_OPENING_M / 2, PANDA_MAX_OPENING_M / 2]
         ranges = [high - low for low, high in zip(lower, upper, strict=True)]
@@ -170,7 +172,10 @@ class PandaArm:
                 q = np.clip(np.array(solution[:7]), self._lower, self._upper)
                 self._teleport_arm(q)
                 position_error_m, orientation_error_rad = pose_errors(self.hand_pose(), target)
-                if position_error_m < _IK_CONVERGED_POSITION_M and orientation_error_rad < _IK_CONVERGED_ORIENTATION_RAD:
+                if (
+                    position_error_m < _IK_CONVERGED_POSITION_M
+                    and orientation_error_rad < _IK_CONVERGED_ORIENTATION_RAD
+                ):
                     break
         finally:
             for joint, state in zip(self._movable, saved, strict=True):
@@ -248,7 +253,10 @@ class PandaArm:
         return self._result(target, "move_hand_linear")
 
     def set_gripper_opening(self, opening_m: float) -> MotionResult:
-        """Drive the fingers to ``opening_m`` apart; blocked fingers give ``reached=False``."""
+        """Drive the fingers to ``opening_m`` apart; blocked fingers give ``reached=False``.
+
+        ``position_error_m`` is the width error; NaN when the opening is out of range (not tried).
+        """
         if not 0.0 <= opening_m <= PANDA_MAX_OPENING_M:
             return MotionResult(
                 False,
@@ -287,7 +295,9 @@ class PandaArm:
         position_error_m, orientation_error_rad = pose_errors(self.hand_pose(), target)
         reached = self._within_tolerance(position_error_m, orientation_error_rad)
         status = "reached the target" if reached else "stopped short of the target (timeout or obstruction)"
-        message = f"{motion} {status}: {position_error_m * 1000:.1f} mm, {math.degrees(orientation_error_rad):.2f} deg off"
+        message = (
+            f"{motion} {status}: {position_error_m * 1000:.1f} mm, {math.degrees(orientation_error_rad):.2f} deg off"
+        )
         return MotionResult(reached, position_error_m, orientation_error_rad, message)
 
     def _teleport_arm(self, q: NDArray[np.float64]) -> None:
@@ -321,7 +331,10 @@ class PandaArm:
             states = self._client.getJointStates(self._robot, self._arm)
             positions = np.array([s[0] for s in states])
             velocities = np.array([s[1] for s in states])
-            if np.max(np.abs(positions - q_goal)) < _JOINT_SETTLED_RAD and np.max(np.abs(velocities)) < _JOINT_SETTLED_RAD_S:
+            if (
+                np.max(np.abs(positions - q_goal)) < _JOINT_SETTLED_RAD
+                and np.max(np.abs(velocities)) < _JOINT_SETTLED_RAD_S
+            ):
                 return
             self._step(1)
 

@@ -61,8 +61,10 @@ T_OPTICAL_OPENGL.setflags(write=False)
 def intrinsics_from_fov(width_px: int, height_px: int, vertical_fov_deg: float) -> NDArray[np.float64]:
     """3×3 pinhole matrix ``K`` for square pixels and a centred principal point."""
     if width_px <= 0 or height_px <= 0 or not 0.0 < vertical_fov_deg < 180.0:
-        raise InputError(f"need a positive image size and a field of view in (0, 180) degrees, got "
-                         f"{width_px}x{height_px}, {vertical_fov_deg}")
+        raise InputError(
+            f"need a positive image size and a field of view in (0, 180) degrees, got "
+            f"{width_px}x{height_px}, {vertical_fov_deg}"
+        )
     focal_px = (height_px / 2.0) / math.tan(math.radians(vertical_fov_deg) / 2.0)
     return np.array(
         [

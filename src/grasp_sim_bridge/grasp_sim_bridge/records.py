@@ -54,7 +54,7 @@ class Frame:
         object.__setattr__(self, "segmentation", _frozen_array(self.segmentation, np.int32))
 
     @property
-    def T_base_camera(self) -> NDArray[np.float64]:
+    def T_base_camera(self) -> NDArray[np.float64]:  # noqa: N802 - frames are named T_<to>_<from>
         """Pose of the optical frame in the base frame, ``T_base_hand · T_hand_camera``."""
         return self.T_base_hand @ self.T_hand_camera
 
@@ -63,7 +63,8 @@ class Frame:
 class SceneInfo:
     """The objects of a freshly reset scene, after they settled.
 
-    ``poses`` are the objects' base-link poses ``T_base_object`` (4×4), in ``body_ids`` order.
+    ``poses`` are the objects' base-link poses ``T_base_object`` (4×4), in ``body_ids`` order;
+    ``split`` is ``"train"`` or ``"test"``, or ``"custom"`` when the caller chose the objects.
     """
 
     seed: int

@@ -8,7 +8,6 @@ tabletop at ``table_top_z_m``.
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 import math
 from types import TracebackType
@@ -22,23 +21,13 @@ from pybullet_utils import bullet_client
 
 from aegdn_core.errors import InputError
 from grasp_sim_bridge.arm import READY_JOINT_POSITIONS_RAD, PandaArm
-from grasp_sim_bridge.camera_rig import (
-    T_HAND_CAMERA,
-    depth_from_buffer,
-    intrinsics_from_fov,
-    projection_matrix_from_intrinsics,
-    view_matrix_from_pose,
-)
+from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
 from grasp_sim_bridge.config import SimConfig
-from grasp_sim_bridge.frames import (
-    as_transform,
-    hand_pose_from_grasp_pose,
-    pose_errors,
-    yaw_flipped_grasp,
-)
 from grasp_sim_bridge.objects import PANDA_MAX_OPENING_M, ObjectSpec, Split, objects_for_split
 from grasp_sim_bridge.records import Frame, GraspOutcome, MotionResult, SceneInfo
+from grasp_sim_bridge.rendering import WristCamera
 from grasp_sim_bridge.scene import SceneBuilder
+from grasp_sim_bridge.trial import judge_grasp, run_top_down_grasp
 
 __all__ = [
     "SimWorld",
@@ -49,8 +38,6 @@ _LOG = logging.getLogger(__name__)
 
 _PANDA_URDF = "franka_panda/panda.urdf"
 _MOTION_TIMEOUT_S = 5.0
-_LIGHT_DISTANCE_M = 3.0
-_TINY_PIXEL_SHIFT_PX = (0.5, -0.5)
 _POSE_STREAM = 0
 _OBJECT_STREAM = 1
 _APPEARANCE_STREAM = 2
@@ -84,60 +71,54 @@ class SimWorld:
         self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         self._client: Any = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         self._connected = True
-        self._plugin_id = -1
         self._step_count = 0
+        camera: WristCamera | None = None
         try:
             self._client.setAdditionalSearchPath(pybullet_data.getDataPath())
             self._client.setGravity(0.0, 0.0, -self._config.gravity_m_s2)
             self._client.setPhysicsEngineParameter(
                 fixedTimeStep=self._config.time_step_s, numSolverIterations=self._config.solver_iterations
             )
-            self._renderer_name, self._renderer_flag = self._start_renderer()
+            camera = WristCamera(self._client, self._config)
             self._scene = SceneBuilder(self._client, self._config, self._step)
             robot = self._client.loadURDF(_PANDA_URDF, [0.0, 0.0, self._config.table_top_z_m], useFixedBase=True)
             self._arm = PandaArm(self._client, robot, self._config, self._step)
-            observation, position_m, orientation_rad = self._arm.solve_ik(
-                observation_hand_pose(self._config), np.array(READY_JOINT_POSITIONS_RAD)
-            )
-            if position_m > self._config.position_tolerance_m or orientation_rad > self._config.orientation_tolerance_rad:
-                raise InputError(
-                    f"observation pose is out of reach ({position_m:.3f} m, {orientation_rad:.3f} rad off): "
-                    "change observation_xy_m or observation_camera_height_m"
-                )
-            self._observation_q = observation
-            self._arm.reset_joints(observation, PANDA_MAX_OPENING_M)
+            self._observation_q = self._solve_observation()
+            self._arm.reset_joints(self._observation_q, PANDA_MAX_OPENING_M)
         except BaseException:
-            self.close()
+            if camera is not None:
+                camera.close()
+            self._client.disconnect()
+            self._connected = False
             raise
-        self._K = intrinsics_from_fov(
-            self._config.image_width_px, self._config.image_height_px, self._config.vertical_fov_deg
+        self._camera = camera
+
+    def _solve_observation(self) -> NDArray[np.float64]:
+        q, position_m, orientation_rad = self._arm.solve_ik(
+            observation_hand_pose(self._config), np.array(READY_JOINT_POSITIONS_RAD)
         )
-        render_K = self._K.copy()
-        if self._renderer_name == "tiny":
-            # The tiny rasteriser samples half a pixel off the centres (measured: +0.5 px in u,
-            # −0.5 px in v); moving the principal point the other way lands pixels on K.
-            render_K[0, 2] -= _TINY_PIXEL_SHIFT_PX[0]
-            render_K[1, 2] -= _TINY_PIXEL_SHIFT_PX[1]
-        self._projection = projection_matrix_from_intrinsics(
-            render_K, self._config.image_width_px, self._config.image_height_px,
-            self._config.near_clip_m, self._config.far_clip_m,
-        )
+        if position_m > self._config.position_tolerance_m or orientation_rad > self._config.orientation_tolerance_rad:
+            raise InputError(
+                f"observation pose is out of reach ({position_m:.3f} m, {orientation_rad:.3f} rad off): "
+                "change observation_xy_m or observation_camera_height_m"
+            )
+        return q
 
     # ---- lifetime ----------------------------------------------------------------------------
 
     def __enter__(self) -> SimWorld:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()
 
     def close(self) -> None:
         """Unload the renderer plugin and disconnect; safe to call twice."""
         if not self._connected:
             return
-        if self._plugin_id >= 0:
-            self._client.unloadPlugin(self._plugin_id)
-            self._plugin_id = -1
+        self._camera.close()
         self._client.disconnect()
         self._connected = False
 
@@ -156,12 +137,17 @@ class SimWorld:
     @property
     def renderer_name(self) -> str:
         """``"egl"`` (EGL plugin, OpenGL) or ``"tiny"`` (pybullet's CPU rasteriser)."""
-        return self._renderer_name
+        return self._camera.renderer_name
 
     @property
     def robot_id(self) -> int:
         """pybullet body id of the Panda."""
         return self._arm.robot_id
+
+    @property
+    def table_id(self) -> int:
+        """pybullet body id of the table."""
+        return self._scene.table_id
 
     @property
     def object_ids(self) -> tuple[int, ...]:
@@ -176,7 +162,7 @@ class SimWorld:
     @property
     def intrinsics(self) -> NDArray[np.float64]:
         """The camera's 3×3 ``K``."""
-        return self._K.copy()
+        return self._camera.intrinsics
 
     @property
     def observation_joint_positions(self) -> NDArray[np.float64]:
@@ -244,51 +230,7 @@ class SimWorld:
 
     def render(self) -> Frame:
         """One frame from the wrist camera at the current hand pose."""
-        config = self._config
-        T_base_hand = self._arm.hand_pose()
-        view = view_matrix_from_pose(T_base_hand @ T_HAND_CAMERA)
-        light: dict[str, Any] = {}
-        if config.randomize_appearance:
-            direction = self._rng.normal(size=3)
-            direction[2] = abs(direction[2]) + 0.5
-            light = {
-                "lightDirection": (direction / np.linalg.norm(direction) * _LIGHT_DISTANCE_M).tolist(),
-                "lightColor": self._rng.uniform(0.7, 1.0, size=3).tolist(),
-                "lightAmbientCoeff": float(self._rng.uniform(0.4, 0.8)),
-                "lightDiffuseCoeff": float(self._rng.uniform(0.3, 0.7)),
-                "lightSpecularCoeff": float(self._rng.uniform(0.0, 0.3)),
-            }
-        width, height = config.image_width_px, config.image_height_px
-        _, _, rgba, depth_buffer, segmentation = self._client.getCameraImage(
-            width, height, view, self._projection, renderer=self._renderer_flag, **light
-        )
-        depth_m = depth_from_buffer(np.reshape(depth_buffer, (height, width)), config.near_clip_m, config.far_clip_m)
-        if config.depth_noise_std_m > 0.0:
-            depth_m = depth_m + self._rng.normal(0.0, config.depth_noise_std_m, size=depth_m.shape).astype(np.float32)
-        return Frame(
-            rgb=np.reshape(np.asarray(rgba, dtype=np.uint8), (height, width, 4))[:, :, :3],
-            depth_m=depth_m,
-            K=self._K,
-            T_base_hand=T_base_hand,
-            T_hand_camera=T_HAND_CAMERA,
-            segmentation=np.reshape(np.asarray(segmentation), (height, width)).astype(np.int32),
-            sim_time_s=self.sim_time_s,
-        )
-
-    def _start_renderer(self) -> tuple[str, int]:
-        choice = self._config.renderer
-        if choice in ("auto", "egl"):
-            spec = importlib.util.find_spec("eglRenderer")
-            if spec is not None and spec.origin is not None:
-                self._plugin_id = self._client.loadPlugin(spec.origin, "_eglRendererPlugin")
-            if self._plugin_id >= 0:
-                _LOG.info("rendering with the EGL plugin (%s)", spec.origin if spec else "?")
-                return "egl", pybullet.ER_BULLET_HARDWARE_OPENGL
-            if choice == "egl":
-                raise InputError("renderer 'egl' was requested but the eglRenderer plugin could not be loaded")
-            _LOG.warning("EGL plugin unavailable; falling back to ER_TINY_RENDERER (slower)")
-        _LOG.info("rendering with ER_TINY_RENDERER")
-        return "tiny", pybullet.ER_TINY_RENDERER
+        return self._camera.capture(self._arm.hand_pose(), self._rng, self.sim_time_s)
 
     # ---- motion primitives -------------------------------------------------------------------
 
@@ -300,7 +242,9 @@ class SimWorld:
         """``(names, positions, velocities)`` of the 7 arm and 2 finger joints."""
         return self._arm.joint_state()
 
-    def move_hand_to(self, T_base_hand_target: NDArray[np.floating], timeout_s: float = _MOTION_TIMEOUT_S) -> MotionResult:
+    def move_hand_to(
+        self, T_base_hand_target: NDArray[np.floating], timeout_s: float = _MOTION_TIMEOUT_S
+    ) -> MotionResult:
         """Free-space move of the hand (IK + joint position control); see ``PandaArm.move_hand_to``."""
         return self._arm.move_hand_to(T_base_hand_target, timeout_s)
 
@@ -334,19 +278,7 @@ class SimWorld:
         """
         rest_z_m = self._scene.rest_height(body_id)
         self._step(math.ceil(self._config.hold_time_s / self._config.time_step_s))
-        return self._judge(body_id, rest_z_m)
-
-    def _judge(self, body_id: int, rest_z_m: float) -> GraspOutcome:
-        gain_m = self._scene.centre_height(body_id) - rest_z_m
-        in_contact = any(self._arm.fingers_touching(body_id))
-        width_m = self._arm.finger_width_m()
-        lifted = gain_m >= self._config.lift_height_m
-        success = lifted and in_contact
-        message = (
-            f"{'held' if success else 'not held'}: height gain {gain_m * 1000:.1f} mm "
-            f"(need {self._config.lift_height_m * 1000:.0f}), finger contact {in_contact}, width {width_m * 1000:.1f} mm"
-        )
-        return GraspOutcome(success, body_id, gain_m, in_contact, width_m, message)
+        return judge_grasp(self._arm, self._scene, self._config, body_id, rest_z_m)
 
     def execute_top_down_grasp(
         self, T_base_grasp: NDArray[np.floating], opening_m: float, timeout_s: float = _MOTION_TIMEOUT_S
@@ -354,38 +286,6 @@ class SimWorld:
         """Pre-grasp above (−approach), open, descend in a line, close, lift, hold, judge.
 
         ``T_base_grasp`` follows :mod:`grasp_sim_bridge.frames` (z approach, y closing line, origin
-        between the fingertips). Of the grasp and its half-turn (the same grasp for parallel jaws)
-        the one nearer the current hand yaw is executed. The outcome is that of the object lifted
-        highest, or body id −1 when the scene is empty.
+        between the fingertips); see :func:`grasp_sim_bridge.trial.run_top_down_grasp`.
         """
-        grasp = as_transform(T_base_grasp, "T_base_grasp")
-        current = self._arm.hand_pose()
-        candidates = [hand_pose_from_grasp_pose(grasp), hand_pose_from_grasp_pose(yaw_flipped_grasp(grasp))]
-        hand_goal = min(candidates, key=lambda pose: pose_errors(current, pose)[1])
-        _, ik_position_m, ik_orientation_rad = self._arm.solve_ik(hand_goal)
-        if ik_position_m > self._config.position_tolerance_m or ik_orientation_rad > self._config.orientation_tolerance_rad:
-            return self._failed_trial(f"grasp pose unreachable ({ik_position_m:.3f} m, {ik_orientation_rad:.3f} rad off)")
-        if not 0.0 < opening_m <= PANDA_MAX_OPENING_M:
-            return self._failed_trial(f"opening {opening_m:.4f} m is outside (0, {PANDA_MAX_OPENING_M}] m")
-        pregrasp = hand_goal.copy()
-        pregrasp[:3, 3] -= self._config.pregrasp_distance_m * hand_goal[:3, 2]
-        self._arm.set_gripper_opening(opening_m)
-        approach = self._arm.move_hand_to(pregrasp, timeout_s)
-        if not approach.reached:
-            return self._failed_trial(f"pre-grasp not reached: {approach.message}")
-        descent = self._arm.move_hand_linear(hand_goal, timeout_s)
-        if not descent.reached:
-            # Fingers touching the object or the table stop the descent short; closing still tries.
-            _LOG.info("descent stopped short: %s", descent.message)
-        self.close_gripper()
-        lift_goal = self._arm.hand_pose()
-        lift_goal[2, 3] += self._config.lift_distance_m
-        self._arm.move_hand_linear(lift_goal, timeout_s)
-        self._step(math.ceil(self._config.hold_time_s / self._config.time_step_s))
-        outcomes = [self._judge(body, self._scene.rest_height(body)) for body in self._scene.object_ids]
-        if not outcomes:
-            return self._failed_trial("no object in the scene")
-        return max(outcomes, key=lambda outcome: (outcome.success, outcome.height_gain_m))
-
-    def _failed_trial(self, reason: str) -> GraspOutcome:
-        return GraspOutcome(False, -1, 0.0, False, self._arm.finger_width_m(), reason)
+        return run_top_down_grasp(self._arm, self._scene, self._config, self._step, T_base_grasp, opening_m, timeout_s)

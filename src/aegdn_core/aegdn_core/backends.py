@@ -1,0 +1,315 @@
+"""Ways to run a grasp network for inference, behind one interface, with clean fallbacks.
+
+A backend turns ``Tensor[N, C, S, S]`` into the four float32 maps ``Tensor[N, 1, S, S]``. The
+kinds, each building on the one before:
+
+- ``eager``: the model as given (eval mode, ``inference_mode``).
+- ``folded``: BatchNorm folded into the convolutions (:func:`aegdn_core.fusion.fold_batchnorm`),
+  channels-last memory layout.
+- ``fused``: also the last transposed convolution merged with the heads and every transposed
+  convolution in sub-pixel form (:func:`aegdn_core.fusion.optimize_for_inference`). Exact.
+- ``compiled``: ``fused`` compiled by ``torch.compile`` (Inductor, with weight freezing).
+
+Precision ``fp32`` or ``bf16``. In bf16 every convolution with at least
+``BF16_MIN_CHANNELS`` input and output channels (the dense block, the inner encoder and decoder
+layers, the merged heads: almost all multiply-accumulates) runs in bfloat16, on the CPU's AMX or
+AVX512-BF16 units, with float32 in and out; the input convolution (4 channels), the attention
+modules and every elementwise operation stay float32. Measured on seeded networks, running
+those in bf16 as well loses the top-1 grasp on a few per cent of scenes (the attention's
+sigmoid gates and the 4-channel input layer amplify rounding), while this split keeps it and
+costs almost nothing. ``eager`` in bf16 is PyTorch's own autocast policy, for comparison.
+
+Where a feature is missing, :func:`make_backend` falls back and logs why: bf16 without hardware
+support runs fp32; a ``torch.compile`` that cannot compile (no C++ compiler, no Triton, any
+compiler error) runs ``fused``. The returned backend's ``name`` says what actually runs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import logging
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, Protocol, get_args, runtime_checkable
+
+import torch
+from torch import Tensor, nn
+
+from aegdn_core.fusion import fold_batchnorm, optimize_for_inference
+
+__all__ = [
+    "BACKENDS",
+    "BF16_MIN_CHANNELS",
+    "PRECISIONS",
+    "BackendKind",
+    "CpuFeatures",
+    "InferenceBackend",
+    "ModelBackend",
+    "Precision",
+    "available_backends",
+    "bf16_support",
+    "compile_support",
+    "cpu_features",
+    "make_backend",
+]
+
+_LOG = logging.getLogger(__name__)
+
+BackendKind = Literal["eager", "folded", "fused", "compiled"]
+Precision = Literal["fp32", "bf16"]
+BACKENDS: tuple[str, ...] = get_args(BackendKind)
+PRECISIONS: tuple[str, ...] = get_args(Precision)
+
+_CPP_COMPILERS = ("g++", "c++", "clang++")
+
+BF16_MIN_CHANNELS = 16
+"""Convolutions narrower than this (in or out) gain nothing from the bf16 matrix units."""
+
+Maps = tuple[Tensor, Tensor, Tensor, Tensor]
+_MAP_COUNT = 4  # quality, cos 2θ, sin 2θ, width
+
+
+@runtime_checkable
+class InferenceBackend(Protocol):
+    """Anything that maps a batch ``Tensor[N, C, S, S]`` to four float32 maps ``Tensor[N, 1, S, S]``."""
+
+    name: str
+
+    def __call__(self, batch: Tensor) -> Maps: ...
+
+
+@dataclass(frozen=True)
+class CpuFeatures:
+    """What this CPU offers for low-precision inference (as PyTorch sees it)."""
+
+    capability: str
+    """PyTorch's vector ISA level, e.g. ``AVX512``."""
+    amx_tile: bool
+    avx512_bf16: bool
+    mkldnn_bf16: bool
+    """oneDNN can run bf16 convolutions (natively or emulated)."""
+
+
+def cpu_features() -> CpuFeatures:
+    """The CPU's bf16-relevant features; each probe that is missing in this PyTorch reads as False."""
+    cpu = torch.cpu
+
+    def probe(name: str) -> bool:
+        check: Callable[[], bool] | None = getattr(cpu, name, None)
+        return bool(check()) if check is not None else False
+
+    mkldnn_bf16 = False
+    if torch.backends.mkldnn.is_available():
+        bf16_check: Callable[[], bool] | None = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+        mkldnn_bf16 = bool(bf16_check()) if bf16_check is not None else False
+    return CpuFeatures(
+        capability=torch.backends.cpu.get_cpu_capability(),
+        amx_tile=probe("_is_amx_tile_supported"),
+        avx512_bf16=probe("_is_avx512_bf16_supported"),
+        mkldnn_bf16=mkldnn_bf16,
+    )
+
+
+def bf16_support(device: torch.device | str = "cpu") -> str:
+    """Empty when bf16 inference is fast on ``device``; otherwise the reason it is not used."""
+    target = torch.device(device)
+    if target.type == "cuda":
+        return "" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "this GPU has no bf16"
+    if target.type != "cpu":
+        return f"bf16 is not set up for device type {target.type!r}"
+    features = cpu_features()
+    if not features.mkldnn_bf16:
+        return "oneDNN reports no bf16 support on this CPU"
+    if not (features.amx_tile or features.avx512_bf16):
+        # Without AMX or AVX512-BF16 oneDNN emulates bf16, which is slower than fp32.
+        return "the CPU has neither AMX nor AVX512-BF16 (bf16 would be emulated, slower than fp32)"
+    return ""
+
+
+def compile_support(device: torch.device | str = "cpu") -> str:
+    """Empty when ``torch.compile`` can be tried on ``device``; otherwise the reason it cannot."""
+    if not hasattr(torch, "compile"):
+        return "this PyTorch has no torch.compile"
+    target = torch.device(device)
+    if target.type == "cpu" and not any(shutil.which(name) for name in _CPP_COMPILERS):
+        return f"no C++ compiler ({', '.join(_CPP_COMPILERS)}) on PATH for Inductor's CPU code"
+    if target.type == "cuda":
+        try:
+            import triton  # noqa: F401 - only probing that it can be imported
+        except ImportError:
+            return "Triton is not installed (Inductor needs it for CUDA code)"
+    return ""
+
+
+def available_backends(device: torch.device | str = "cpu") -> tuple[tuple[str, str], ...]:
+    """Every ``(backend, precision)`` pair that runs natively on ``device`` (no fallback needed)."""
+    pairs: list[tuple[str, str]] = []
+    for precision in PRECISIONS:
+        if precision == "bf16" and bf16_support(device):
+            continue
+        for backend in BACKENDS:
+            if backend == "compiled" and compile_support(device):
+                continue
+            pairs.append((backend, precision))
+    return tuple(pairs)
+
+
+class ModelBackend:
+    """One prepared network: a callable module plus how its input and output are converted.
+
+    ``name`` is ``"<backend>-<precision>"`` of what actually runs; ``fallback`` explains any
+    difference from what was asked (empty when none).
+    """
+
+    def __init__(
+        self,
+        module: Callable[[Tensor], tuple[Tensor, ...]],
+        backend: str,
+        precision: str,
+        device: torch.device,
+        *,
+        channels_last: bool,
+        autocast: bool = False,
+        fallback: str = "",
+    ) -> None:
+        self._module = module
+        self.backend = backend
+        self.precision = precision
+        self.device = device
+        self.fallback = fallback
+        self.name = f"{backend}-{precision}"
+        self._channels_last = channels_last
+        self._autocast = autocast
+
+    def __call__(self, batch: Tensor) -> Maps:
+        """The four float32 maps ``[N, 1, S, S]`` of ``batch: Tensor[N, C, S, S]``."""
+        memory_format = torch.channels_last if self._channels_last else torch.contiguous_format
+        prepared = batch.to(self.device, torch.float32, memory_format=memory_format)
+        autocast = (
+            torch.autocast(self.device.type, dtype=torch.bfloat16) if self._autocast else contextlib.nullcontext()
+        )
+        with torch.inference_mode(), autocast:
+            outputs = self._module(prepared)
+        if len(outputs) != _MAP_COUNT:
+            raise ValueError(f"the network returned {len(outputs)} maps, expected {_MAP_COUNT}")
+        quality, cos2, sin2, width = (output.float().contiguous() for output in outputs)
+        return quality, cos2, sin2, width
+
+    def __repr__(self) -> str:
+        reason = f", fallback={self.fallback!r}" if self.fallback else ""
+        return f"ModelBackend({self.name!r} on {self.device}{reason})"
+
+
+class _Bfloat16Conv(nn.Module):
+    """A convolution computed in bfloat16 between float32 tensors (weights stored in bf16 once)."""
+
+    def __init__(self, conv: nn.Conv2d) -> None:
+        super().__init__()
+        self.conv = copy.deepcopy(conv).to(torch.bfloat16)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.conv(x.to(torch.bfloat16)).to(x.dtype)
+
+
+def _bf16_convolutions(module: nn.Module) -> nn.Module:
+    """``module`` (already a private copy) with its wide convolutions switched to bf16, in place."""
+    wide = [
+        name
+        for name, layer in module.named_modules()
+        if isinstance(layer, nn.Conv2d)
+        and layer.in_channels >= BF16_MIN_CHANNELS
+        and layer.out_channels >= BF16_MIN_CHANNELS
+    ]
+    for name in wide:
+        module.set_submodule(name, _Bfloat16Conv(module.get_submodule(name)))  # type: ignore[arg-type]
+    return module
+
+
+def _example_shape(model: nn.Module, example_shape: tuple[int, int, int] | None) -> tuple[int, int, int]:
+    if example_shape is not None:
+        return example_shape
+    config = getattr(model, "config", None)
+    channels = getattr(config, "in_channels", None)
+    size = getattr(config, "input_size", None)
+    if isinstance(channels, int) and isinstance(size, int):
+        return channels, size, size
+    raise ValueError("pass example_shape=(C, S, S): the model has no config with in_channels and input_size")
+
+
+def _compile(module: nn.Module, example: Tensor) -> Callable[[Tensor], tuple[Tensor, ...]]:
+    """``torch.compile`` with Inductor and frozen weights, compiled now on ``example``."""
+    compiled = torch.compile(module, backend="inductor", options={"freezing": True})
+    with torch.inference_mode():
+        compiled(example.contiguous(memory_format=torch.channels_last))
+    return compiled  # type: ignore[return-value]
+
+
+def make_backend(
+    model: nn.Module,
+    backend: BackendKind = "fused",
+    precision: Precision = "fp32",
+    device: torch.device | str = "cpu",
+    *,
+    example_shape: tuple[int, int, int] | None = None,
+) -> ModelBackend:
+    """Prepare ``model`` for inference as ``backend`` in ``precision`` on ``device``; never mutates it.
+
+    Falls back, logging a warning with the reason, where a feature is missing: bf16 -> fp32 (no
+    hardware bf16), ``compiled`` -> ``fused`` (``torch.compile`` unavailable or failing). A
+    ``compiled`` backend compiles at once on a zero input of ``example_shape`` ``(C, S, S)``
+    (default: from ``model.config``), so a failure shows here and not on the first frame;
+    that takes tens of seconds on a 2-core CPU. Raises ``ValueError`` for an unknown backend or
+    precision.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    target = torch.device(device)
+    reasons: list[str] = []
+    actual_precision: str = precision
+    if precision == "bf16":
+        missing = bf16_support(target)
+        if missing:
+            reasons.append(f"bf16 -> fp32: {missing}")
+            actual_precision = "fp32"
+    actual_backend: str = backend
+    if backend == "compiled":
+        missing = compile_support(target)
+        if missing:
+            reasons.append(f"compiled -> fused: {missing}")
+            actual_backend = "fused"
+
+    if actual_backend == "eager":
+        # A copy, so that switching it to eval mode or moving it leaves the caller's model alone.
+        module = copy.deepcopy(model).to(target).eval()
+        result = ModelBackend(
+            module, "eager", actual_precision, target, channels_last=False, autocast=actual_precision == "bf16"
+        )
+        return _report(result, backend, precision, reasons)
+
+    prepared = fold_batchnorm(model) if actual_backend == "folded" else optimize_for_inference(model)
+    if actual_precision == "bf16":
+        prepared = _bf16_convolutions(prepared)
+    prepared = prepared.to(target).to(memory_format=torch.channels_last).eval()
+    callable_module: Callable[[Tensor], tuple[Tensor, ...]] = prepared
+    if actual_backend == "compiled":
+        example = torch.zeros((1, *_example_shape(model, example_shape)), device=target)
+        try:
+            callable_module = _compile(prepared, example)
+        except Exception as err:  # any compiler failure must still leave a working detector
+            reasons.append(f"compiled -> fused: torch.compile failed: {type(err).__name__}: {err}")
+            actual_backend = "fused"
+    result = ModelBackend(callable_module, actual_backend, actual_precision, target, channels_last=True)
+    return _report(result, backend, precision, reasons)
+
+
+def _report(result: ModelBackend, backend: str, precision: str, reasons: list[str]) -> ModelBackend:
+    result.fallback = "; ".join(reasons)
+    if reasons:
+        _LOG.warning("asked for %s-%s, running %s: %s", backend, precision, result.name, result.fallback)
+    else:
+        _LOG.debug("inference backend %s on %s", result.name, result.device)
+    return result

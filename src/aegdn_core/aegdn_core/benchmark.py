@@ -1,0 +1,746 @@
+"""``aegdn benchmark``: how fast each inference backend runs the grasp networks, and whether it agrees.
+
+For AE-GDN and, for comparison, GG-CNN (depth) and GR-ConvNet (RGB-D, 32 channels) at the same
+input, every requested ``(backend, precision)`` of :mod:`aegdn_core.backends` is
+
+1. built (its setup time, compilation included, is reported),
+2. checked against eager fp32 on a set of realistic inputs: the top-1 grasp must match (IoU above
+   ``TOP1_MIN_IOU`` and axes within ``TOP1_MAX_ANGLE_DEG``) on at least ``AGREEMENT_MIN_FRACTION``
+   of them; the largest and mean absolute error of each map are reported too,
+3. timed at batch 1 after a warm-up, round-robin with the other backends of the same network so
+   that a change in machine load hits all of them alike; medians and 95th percentiles, and the
+   ratio of each median to eager fp32's from the same rounds.
+
+The inputs are synthetic tabletop RGB-D frames (a tilted table, boxes and domes of random size,
+pose and colour, sensor noise, holes) passed through the detector's own
+:func:`~aegdn_core.preprocess.prepare_input`. AE-GDN uses the shipped weights when they exist
+(:func:`~aegdn_core.pipeline.default_weights_path`) or a given checkpoint; otherwise, as the peers
+always do, a seeded random network whose BatchNorm statistics are measured on the scenes and
+whose heads are scaled to plausible map ranges, because an uncalibrated random network gives
+maps too degenerate to compare (zero widths, quality in the tens). The result says which.
+
+Pre- and post-processing (``prepare_input`` on a 640x480 frame, ``detect_grasps`` on the maps) are
+timed too, and the whole pipeline with eager fp32 and with the best agreeing backend. Peak memory:
+the process's peak resident set while each backend is built and checked (Linux lets us reset the
+peak in between), tracemalloc's peak for pre- and post-processing, and on CUDA the allocator's peak.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import platform
+import resource
+import statistics
+import time
+import tracemalloc
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from aegdn_core.backends import (
+    BACKENDS,
+    PRECISIONS,
+    InferenceBackend,
+    ModelBackend,
+    cpu_features,
+    make_backend,
+)
+from aegdn_core.checkpoint import load_checkpoint
+from aegdn_core.complexity import count_macs, count_parameters
+from aegdn_core.geometry import angle_difference_rad, rectangle_iou
+from aegdn_core.grasp import GraspRectangle
+from aegdn_core.model import AEGDN, ModelConfig, build_model
+from aegdn_core.peers import GGCNN, GGCNNConfig, GRConvNet, GRConvNetConfig, build_ggcnn, build_grconvnet
+from aegdn_core.pipeline import default_weights_path
+from aegdn_core.postprocess import PostprocessConfig, best_grasp, detect_grasps
+from aegdn_core.preprocess import CropResize, center_crop, prepare_input
+
+__all__ = [
+    "AGREEMENT_MIN_FRACTION",
+    "DEFAULT_BACKENDS",
+    "TOP1_MAX_ANGLE_DEG",
+    "TOP1_MIN_IOU",
+    "Agreement",
+    "BackendResult",
+    "BenchmarkConfig",
+    "BenchmarkResult",
+    "NetworkResult",
+    "StageTimings",
+    "format_table",
+    "parse_backend_list",
+    "run_benchmark",
+    "synthetic_scene",
+]
+
+_LOG = logging.getLogger(__name__)
+
+TOP1_MIN_IOU = 0.9
+TOP1_MAX_ANGLE_DEG = 5.0
+AGREEMENT_MIN_FRACTION = 0.99
+
+DEFAULT_BACKENDS: tuple[tuple[str, str], ...] = tuple(
+    (backend, precision) for precision in PRECISIONS for backend in BACKENDS
+)
+_REFERENCE = ("eager", "fp32")
+
+SCENE_HEIGHT_PX = 480
+SCENE_WIDTH_PX = 640
+_TABLE_DEPTH_RANGE_M = (0.55, 0.80)
+_TABLE_TILT_M_PER_PX = 1.5e-4
+_OBJECT_COUNT_RANGE = (1, 5)  # upper bound exclusive
+_OBJECT_HALF_LENGTH_RANGE_PX = (12.0, 60.0)
+_OBJECT_HALF_WIDTH_RANGE_PX = (8.0, 35.0)
+_OBJECT_HEIGHT_RANGE_M = (0.02, 0.12)
+_DEPTH_NOISE_M = 0.001
+_HOLE_COUNT_RANGE = (0, 6)
+_HOLE_RADIUS_RANGE_PX = (2, 10)
+_TABLE_TEXTURE_STD = 6.0
+
+_CALIBRATION_SCENES = 8
+# (mean, standard deviation) the calibrated random heads are scaled to: quality, cos, sin, width.
+_HEAD_TARGETS = ((0.3, 0.15), (0.0, 0.5), (0.0, 0.5), (0.3, 0.1))
+
+_MIB = 1024.0 * 1024.0
+_KIB_PER_MIB = 1024.0
+_P95 = 0.95
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    """What to measure; ``backends`` lists ``(backend, precision)`` pairs (eager fp32 is always added)."""
+
+    input_size: int = 300
+    dense_layers: int = 18
+    threads: int = 2
+    warmup: int = 5
+    repeats: int = 30
+    scenes: int = 100
+    device: str = "cpu"
+    backends: tuple[tuple[str, str], ...] = DEFAULT_BACKENDS
+    peers: bool = True
+    weights: str | None = None
+    seed: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("threads", "repeats", "scenes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.warmup < 0:
+            raise ValueError(f"warmup must be >= 0, got {self.warmup}")
+        for backend, precision in self.backends:
+            if backend not in BACKENDS or precision not in PRECISIONS:
+                raise ValueError(
+                    f"unknown backend {backend}-{precision}: backends are {BACKENDS}, precisions {PRECISIONS}"
+                )
+        # The model configs check the input size and depth; fail here, before any work.
+        ModelConfig(dense_layers=self.dense_layers, input_size=self.input_size)
+        GGCNNConfig(input_size=self.input_size)
+        GRConvNetConfig(input_size=self.input_size)
+
+
+@dataclass(frozen=True)
+class Agreement:
+    """How one backend's maps compare with eager fp32's on the same inputs (maps: quality, cos, sin, width)."""
+
+    scenes: int
+    top1_matches: int
+    top1_fraction: float
+    passed: bool
+    max_abs_error: tuple[float, float, float, float]
+    mean_abs_error: tuple[float, float, float, float]
+    worst_iou: float
+    worst_angle_deg: float
+
+
+@dataclass(frozen=True)
+class BackendResult:
+    """One backend of one network: what ran, how long it took, how well it agrees."""
+
+    requested: str
+    backend: str
+    fallback: str
+    setup_s: float
+    median_ms: float
+    p95_ms: float
+    ratio_to_eager_fp32: float
+    peak_memory_mib: float
+    agreement: Agreement
+
+
+@dataclass(frozen=True)
+class NetworkResult:
+    """All backends of one network, and the fastest that agrees with eager fp32."""
+
+    network: str
+    modality: str
+    parameters: int
+    macs: int
+    weights: str
+    results: tuple[BackendResult, ...]
+    eager_fp32_ms: float
+    best_ms: float
+    best_backend: str
+    ratio_to_eager_fp32: float
+
+
+@dataclass(frozen=True)
+class StageTimings:
+    """AE-GDN's pipeline around the network (medians, ms; peak allocations by tracemalloc, MiB)."""
+
+    preprocess_ms: float
+    postprocess_ms: float
+    pipeline_eager_fp32_ms: float
+    pipeline_best_ms: float
+    preprocess_peak_mib: float
+    postprocess_peak_mib: float
+
+
+@dataclass(frozen=True)
+class BenchmarkResult:
+    """Everything one run measured; ``to_dict`` is the ``--json`` output."""
+
+    environment: dict[str, Any]
+    config: BenchmarkConfig
+    aegdn: NetworkResult
+    peers: tuple[NetworkResult, ...]
+    stages: StageTimings
+    process_peak_rss_mib: float
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict[str, Any]:
+        """One JSON-ready object; its top-level ``eager_fp32_ms``, ``best_ms``, ``best_backend`` and
+        ``ratio_to_eager_fp32`` are AE-GDN's model forward."""
+        return {
+            "eager_fp32_ms": self.aegdn.eager_fp32_ms,
+            "best_ms": self.aegdn.best_ms,
+            "best_backend": self.aegdn.best_backend,
+            "ratio_to_eager_fp32": self.aegdn.ratio_to_eager_fp32,
+            "environment": self.environment,
+            "config": asdict(self.config),
+            "networks": [asdict(self.aegdn), *(asdict(peer) for peer in self.peers)],
+            "stages": asdict(self.stages),
+            "process_peak_rss_mib": self.process_peak_rss_mib,
+            "notes": list(self.notes),
+        }
+
+
+def parse_backend_list(text: str) -> tuple[tuple[str, str], ...]:
+    """``"fused-bf16,compiled-bf16"`` -> ``(("fused", "bf16"), ("compiled", "bf16"))``; ``"all"`` -> every pair."""
+    if text.strip() == "all":
+        return DEFAULT_BACKENDS
+    pairs = []
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        backend, _, precision = item.partition("-")
+        if backend not in BACKENDS or precision not in PRECISIONS:
+            raise ValueError(
+                f"{item!r} is not <backend>-<precision> with backend in {BACKENDS} and precision in {PRECISIONS}"
+            )
+        pairs.append((backend, precision))
+    if not pairs:
+        raise ValueError("the backend list is empty")
+    return tuple(pairs)
+
+
+def synthetic_scene(rng: np.random.Generator) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+    """A 640x480 tabletop frame: ``rgb`` ``[H, W, 3]`` uint8 and ``depth_m`` ``[H, W]`` float32 (NaN holes).
+
+    A table seen from above at 0.55-0.8 m, slightly tilted, textured, with one to four objects:
+    boxes (flat tops) and domes (ellipsoid caps) 2-12 cm high, shaded by height.
+    """
+    rows, cols = np.mgrid[0:SCENE_HEIGHT_PX, 0:SCENE_WIDTH_PX].astype(np.float32)
+    tilt_x, tilt_y = rng.uniform(-_TABLE_TILT_M_PER_PX, _TABLE_TILT_M_PER_PX, 2)
+    table_m = rng.uniform(*_TABLE_DEPTH_RANGE_M)
+    depth = table_m + tilt_x * (cols - SCENE_WIDTH_PX / 2) + tilt_y * (rows - SCENE_HEIGHT_PX / 2)
+    colour = np.empty((SCENE_HEIGHT_PX, SCENE_WIDTH_PX, 3), np.float32)
+    colour[:] = rng.uniform(60.0, 200.0, 3)
+    colour += rng.normal(0.0, _TABLE_TEXTURE_STD, (SCENE_HEIGHT_PX, SCENE_WIDTH_PX, 1))
+    for _ in range(rng.integers(*_OBJECT_COUNT_RANGE)):
+        centre_x = rng.uniform(0.3, 0.7) * SCENE_WIDTH_PX
+        centre_y = rng.uniform(0.25, 0.75) * SCENE_HEIGHT_PX
+        half_length = rng.uniform(*_OBJECT_HALF_LENGTH_RANGE_PX)
+        half_width = rng.uniform(*_OBJECT_HALF_WIDTH_RANGE_PX)
+        angle = rng.uniform(0.0, math.pi)
+        along = (cols - centre_x) * math.cos(angle) + (rows - centre_y) * math.sin(angle)
+        across = (rows - centre_y) * math.cos(angle) - (cols - centre_x) * math.sin(angle)
+        if rng.random() < 0.5:
+            inside = (np.abs(along) < half_length) & (np.abs(across) < half_width)
+            profile = np.ones_like(along)
+        else:
+            radius_sq = (along / half_length) ** 2 + (across / half_width) ** 2
+            inside = radius_sq < 1.0
+            profile = np.sqrt(np.clip(1.0 - radius_sq, 0.0, 1.0))
+        top = table_m - rng.uniform(*_OBJECT_HEIGHT_RANGE_M) * profile
+        depth = np.where(inside, np.minimum(depth, top), depth)
+        shade = 0.7 + 0.3 * profile[..., np.newaxis]
+        colour = np.where(inside[..., np.newaxis], rng.uniform(0.0, 255.0, 3) * shade, colour)
+    depth = (depth + rng.normal(0.0, _DEPTH_NOISE_M, depth.shape)).astype(np.float32)
+    for _ in range(rng.integers(*_HOLE_COUNT_RANGE)):
+        centre = (int(rng.integers(0, SCENE_WIDTH_PX)), int(rng.integers(0, SCENE_HEIGHT_PX)))
+        cv2.circle(depth, centre, int(rng.integers(*_HOLE_RADIUS_RANGE_PX)), float("nan"), -1)
+    return np.clip(colour, 0.0, 255.0).astype(np.uint8), depth
+
+
+def _scene_crop(input_size: int) -> CropResize:
+    return center_crop(SCENE_HEIGHT_PX, SCENE_WIDTH_PX, SCENE_HEIGHT_PX, input_size)
+
+
+@contextmanager
+def _torch_threads(count: int) -> Iterator[None]:
+    previous = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _reset_peak_memory(device: torch.device) -> bool:
+    """Start a new peak-memory window; False where the process peak cannot be reset."""
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        return True
+    try:
+        # Linux: writing 5 resets the process's peak resident set size (VmHWM).
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return True
+
+
+def _peak_memory_mib(device: torch.device) -> float:
+    """Peak since the last reset: the CUDA allocator's on a GPU, the process's resident set on a CPU."""
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / _MIB
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / _KIB_PER_MIB
+    except OSError:
+        pass
+    return _process_peak_rss_mib()
+
+
+def _process_peak_rss_mib() -> float:
+    # ru_maxrss is in KiB on Linux.
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / _KIB_PER_MIB
+
+
+def _head_convs(model: nn.Module) -> tuple[nn.Conv2d, nn.Conv2d, nn.Conv2d, nn.Conv2d]:
+    if isinstance(model, AEGDN):
+        return model.quality_head, model.cos_head, model.sin_head, model.width_head
+    if isinstance(model, GGCNN | GRConvNet):
+        heads = model.heads
+        return heads.quality, heads.cos, heads.sin, heads.width
+    raise TypeError(f"no known heads on {type(model).__name__}")
+
+
+def _calibrate(model: nn.Module, batch: Tensor) -> nn.Module:
+    """Measure BatchNorm statistics on ``batch``, then scale each head to ``_HEAD_TARGETS``; in place."""
+    norms = [module for module in model.modules() if isinstance(module, nn.BatchNorm2d)]
+    with torch.no_grad():
+        if norms:
+            for norm in norms:
+                norm.reset_running_stats()
+                norm.momentum = None  # a plain average over the calibration pass
+            model.train()
+            model(batch)
+        model.eval()
+        outputs = model(batch)
+        for head, output, (mean, std) in zip(_head_convs(model), outputs, _HEAD_TARGETS, strict=True):
+            scale = std / max(float(output.std()), 1e-12)
+            head.weight.mul_(scale)
+            head.bias.copy_((head.bias - output.mean()) * scale + mean)  # type: ignore[union-attr]
+    return model
+
+
+def _seeded(builder: Callable[[], nn.Module], seed: int) -> nn.Module:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return builder()
+
+
+@dataclass(frozen=True)
+class _Network:
+    name: str
+    modality: str
+    model: nn.Module
+    weights: str
+    inputs: tuple[Tensor, ...]
+
+
+Scene = tuple[NDArray[np.uint8], NDArray[np.float32]]
+
+
+def _scene_inputs(scenes: Sequence[Scene], crop: CropResize, modality: str) -> tuple[Tensor, ...]:
+    return tuple(torch.from_numpy(prepare_input(rgb, depth, crop, modality))[None] for rgb, depth in scenes)
+
+
+def _networks(config: BenchmarkConfig, scenes: Sequence[Scene]) -> list[_Network]:
+    crop = _scene_crop(config.input_size)
+    networks: list[_Network] = []
+    weights_path = Path(config.weights) if config.weights else default_weights_path()
+    if weights_path is not None and weights_path.is_file():
+        loaded = load_checkpoint(weights_path)
+        model_config = loaded.config
+        if model_config.input_size != config.input_size:
+            model_config = ModelConfig(
+                modality=model_config.modality,
+                dense_layers=model_config.dense_layers,
+                attention=model_config.attention,
+                input_size=config.input_size,
+            )
+        aegdn: nn.Module = build_model(model_config)
+        aegdn.load_state_dict(loaded.model.state_dict())
+        inputs = _scene_inputs(scenes, crop, model_config.modality)
+        weights = f"trained: {weights_path}"
+    else:
+        model_config = ModelConfig(dense_layers=config.dense_layers, input_size=config.input_size)
+        inputs = _scene_inputs(scenes, crop, model_config.modality)
+        aegdn = _calibrate(
+            _seeded(lambda: build_model(model_config), config.seed), torch.cat(inputs[:_CALIBRATION_SCENES])
+        )
+        weights = f"seeded random (seed {config.seed}), BatchNorm and heads calibrated on the scenes"
+    networks.append(_Network("AE-GDN", model_config.modality, aegdn.eval(), weights, inputs))
+    if config.peers:
+        peer_weights = f"seeded random (seed {config.seed}), BatchNorm and heads calibrated on the scenes"
+        for name, modality, builder in (
+            ("GG-CNN", "depth", lambda: build_ggcnn(GGCNNConfig(in_channels=1, input_size=config.input_size))),
+            (
+                "GR-ConvNet",
+                "rgbd",
+                lambda: build_grconvnet(GRConvNetConfig(in_channels=4, input_size=config.input_size)),
+            ),
+        ):
+            peer_inputs = _scene_inputs(scenes, crop, modality)
+            peer = _calibrate(_seeded(builder, config.seed), torch.cat(peer_inputs[:_CALIBRATION_SCENES]))
+            networks.append(_Network(name, modality, peer.eval(), peer_weights, peer_inputs))
+    return networks
+
+
+def _maps_numpy(maps: Sequence[Tensor]) -> tuple[NDArray[np.float32], ...]:
+    return tuple(m[0, 0].detach().float().cpu().numpy() for m in maps)
+
+
+def _top1(maps: Sequence[Tensor], postprocess: PostprocessConfig) -> GraspRectangle:
+    return best_grasp(*_maps_numpy(maps), config=postprocess).rectangle
+
+
+def _agreement(
+    reference: Sequence[tuple[Tensor, ...]],
+    runner: InferenceBackend,
+    inputs: Sequence[Tensor],
+    postprocess: PostprocessConfig,
+) -> Agreement:
+    """Compare ``runner``'s maps and top-1 grasps on ``inputs`` with the reference maps of the same inputs."""
+    matches = 0
+    worst_iou = 1.0
+    worst_angle_deg = 0.0
+    max_error = [0.0] * len(_HEAD_TARGETS)
+    error_sums = [0.0] * len(_HEAD_TARGETS)
+    for ref_maps, batch in zip(reference, inputs, strict=True):
+        cand_maps = tuple(m.cpu() for m in runner(batch))
+        for index, (ref, cand) in enumerate(zip(ref_maps, cand_maps, strict=True)):
+            difference = (ref - cand).abs()
+            max_error[index] = max(max_error[index], float(difference.max()))
+            error_sums[index] += float(difference.mean())
+        ref_grasp = _top1(ref_maps, postprocess)
+        cand_grasp = _top1(cand_maps, postprocess)
+        iou = rectangle_iou(ref_grasp, cand_grasp)
+        angle_deg = math.degrees(angle_difference_rad(ref_grasp.angle_rad, cand_grasp.angle_rad))
+        worst_iou = min(worst_iou, iou)
+        worst_angle_deg = max(worst_angle_deg, angle_deg)
+        matches += iou > TOP1_MIN_IOU and angle_deg <= TOP1_MAX_ANGLE_DEG
+    count = len(reference)
+    fraction = matches / count
+    quality_err, cos_err, sin_err, width_err = (total / count for total in error_sums)
+    return Agreement(
+        scenes=count,
+        top1_matches=matches,
+        top1_fraction=fraction,
+        passed=fraction >= AGREEMENT_MIN_FRACTION,
+        max_abs_error=(max_error[0], max_error[1], max_error[2], max_error[3]),
+        mean_abs_error=(quality_err, cos_err, sin_err, width_err),
+        worst_iou=worst_iou,
+        worst_angle_deg=worst_angle_deg,
+    )
+
+
+def _round_robin_ms(
+    calls: Mapping[str, Callable[[], object]], warmup: int, repeats: int, device: torch.device, progress: tqdm
+) -> dict[str, list[float]]:
+    """Each call's times in ms, measured in interleaved rounds so load changes hit all alike."""
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for round_index in range(warmup + repeats):
+        for name, call in calls.items():
+            _synchronize(device)
+            started = time.perf_counter()
+            call()
+            _synchronize(device)
+            if round_index >= warmup:
+                times[name].append((time.perf_counter() - started) * 1e3)
+        progress.update(1)
+    return times
+
+
+def _p95(values: Sequence[float]) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, math.ceil(_P95 * len(ordered)) - 1)]
+
+
+def _measure_network(
+    network: _Network,
+    config: BenchmarkConfig,
+    device: torch.device,
+    progress: tqdm,
+) -> tuple[NetworkResult, InferenceBackend, InferenceBackend]:
+    """The network's results, its eager fp32 backend and its best agreeing backend."""
+    pairs = list(dict.fromkeys([_REFERENCE, *config.backends]))
+    channels, height, width = network.inputs[0].shape[1:]
+    example_shape = (int(channels), int(height), int(width))
+    postprocess = PostprocessConfig()
+    built: dict[str, ModelBackend] = {}
+    setups: dict[str, float] = {}
+    peaks: dict[str, float] = {}
+    agreements: dict[str, Agreement] = {}
+    reference: list[tuple[Tensor, ...]] = []
+    for backend, precision in pairs:
+        requested = f"{backend}-{precision}"
+        progress.set_description(f"{network.name} {requested}")
+        _reset_peak_memory(device)
+        started = time.perf_counter()
+        runner = make_backend(network.model, backend, precision, device, example_shape=example_shape)  # type: ignore[arg-type]
+        setups[requested] = time.perf_counter() - started
+        if not reference:
+            reference = [tuple(m.cpu() for m in runner(batch)) for batch in network.inputs]
+        agreements[requested] = _agreement(reference, runner, network.inputs, postprocess)
+        peaks[requested] = _peak_memory_mib(device)
+        built[requested] = runner
+        progress.update(1)
+    progress.set_description(f"{network.name} timing")
+    example = network.inputs[0].to(device)
+    times = _round_robin_ms(
+        {name: (lambda r=runner: r(example)) for name, runner in built.items()},
+        config.warmup,
+        config.repeats,
+        device,
+        progress,
+    )
+    reference_name = "-".join(_REFERENCE)
+    eager_ms = statistics.median(times[reference_name])
+    results = [
+        BackendResult(
+            requested=name,
+            backend=runner.name,
+            fallback=runner.fallback,
+            setup_s=setups[name],
+            median_ms=statistics.median(times[name]),
+            p95_ms=_p95(times[name]),
+            ratio_to_eager_fp32=statistics.median(times[name]) / eager_ms,
+            peak_memory_mib=peaks[name],
+            agreement=agreements[name],
+        )
+        for name, runner in built.items()
+    ]
+    # eager fp32 agrees with itself, so there is always a candidate.
+    best = min((result for result in results if result.agreement.passed), key=lambda result: result.median_ms)
+    summary = NetworkResult(
+        network=network.name,
+        modality=network.modality,
+        parameters=count_parameters(network.model),
+        macs=count_macs(network.model, example_shape[-1], example_shape[0]),
+        weights=network.weights,
+        results=tuple(results),
+        eager_fp32_ms=eager_ms,
+        best_ms=best.median_ms,
+        best_backend=best.backend,
+        ratio_to_eager_fp32=best.median_ms / eager_ms,
+    )
+    return summary, built[reference_name], built[best.requested]
+
+
+def _measure_stages(
+    config: BenchmarkConfig,
+    network: _Network,
+    scene: Scene,
+    eager: InferenceBackend,
+    best: InferenceBackend,
+    device: torch.device,
+    progress: tqdm,
+) -> StageTimings:
+    rgb, depth = scene
+    crop = _scene_crop(config.input_size)
+    postprocess = PostprocessConfig()
+    maps = _maps_numpy(eager(network.inputs[0]))
+
+    def preprocess() -> object:
+        return prepare_input(rgb, depth, crop, network.modality)
+
+    def postprocess_maps() -> object:
+        return detect_grasps(*maps, config=postprocess, crop=crop)
+
+    def pipeline(backend: InferenceBackend) -> Callable[[], object]:
+        def run() -> object:
+            batch = torch.from_numpy(prepare_input(rgb, depth, crop, network.modality))[None]
+            return detect_grasps(*_maps_numpy(backend(batch)), config=postprocess, crop=crop)
+
+        return run
+
+    progress.set_description("pipeline timing")
+    times = _round_robin_ms(
+        {
+            "pre": preprocess,
+            "post": postprocess_maps,
+            "eager": pipeline(eager),
+            "best": pipeline(best),
+        },
+        config.warmup,
+        config.repeats,
+        device,
+        progress,
+    )
+    peaks = []
+    for call in (preprocess, postprocess_maps):
+        tracemalloc.start()
+        try:
+            call()
+            peaks.append(tracemalloc.get_traced_memory()[1] / _MIB)
+        finally:
+            tracemalloc.stop()
+    return StageTimings(
+        preprocess_ms=statistics.median(times["pre"]),
+        postprocess_ms=statistics.median(times["post"]),
+        pipeline_eager_fp32_ms=statistics.median(times["eager"]),
+        pipeline_best_ms=statistics.median(times["best"]),
+        preprocess_peak_mib=peaks[0],
+        postprocess_peak_mib=peaks[1],
+    )
+
+
+def _device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _environment(config: BenchmarkConfig, device: torch.device) -> dict[str, Any]:
+    features = cpu_features()
+    return {
+        "device": str(device),
+        "device_name": _device_name(device),
+        "threads": config.threads,
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "cpu_capability": features.capability,
+        "amx_tile": features.amx_tile,
+        "avx512_bf16": features.avx512_bf16,
+        "mkldnn_bf16": features.mkldnn_bf16,
+    }
+
+
+def run_benchmark(config: BenchmarkConfig | None = None) -> BenchmarkResult:
+    """Measure every requested backend of AE-GDN (and the peers); see the module docstring."""
+    config = config or BenchmarkConfig()
+    device = torch.device(config.device)
+    rng = np.random.default_rng(config.seed)
+    pairs = 1 + sum(pair != _REFERENCE for pair in config.backends)
+    network_count = 3 if config.peers else 1
+    rounds = config.warmup + config.repeats
+    total_steps = network_count * (pairs + rounds) + rounds
+    with _torch_threads(config.threads), tqdm(total=total_steps, disable=not config.progress, leave=False) as bar:
+        bar.set_description("making scenes")
+        scenes = [synthetic_scene(rng) for _ in range(max(config.scenes, 1))]
+        networks = _networks(config, scenes)
+        notes = []
+        if not _reset_peak_memory(device):
+            notes.append("the process's peak memory could not be reset: per-backend peaks are cumulative")
+        aegdn_network, *peer_networks = networks
+        aegdn_summary, eager, best = _measure_network(aegdn_network, config, device, bar)
+        stages = _measure_stages(config, aegdn_network, scenes[0], eager, best, device, bar)
+        del eager, best  # free the compiled graphs before the peers
+        peer_summaries = [_measure_network(network, config, device, bar)[0] for network in peer_networks]
+    summaries = [aegdn_summary, *peer_summaries]
+    for summary in summaries:
+        failing = [r.requested for r in summary.results if not r.agreement.passed]
+        if failing:
+            notes.append(
+                f"{summary.network}: {', '.join(failing)} miss the top-1 agreement and are not eligible as best"
+            )
+    return BenchmarkResult(
+        environment=_environment(config, device),
+        config=config,
+        aegdn=aegdn_summary,
+        peers=tuple(peer_summaries),
+        stages=stages,
+        process_peak_rss_mib=_process_peak_rss_mib(),
+        notes=tuple(notes),
+    )
+
+
+def _errors(values: Sequence[float]) -> str:
+    return "/".join(f"{value:.1e}" for value in values)
+
+
+def format_table(result: BenchmarkResult) -> str:
+    """A plain-text report of ``result``: one row per network and backend, then the pipeline stages."""
+    env = result.environment
+    lines = [
+        f"device {env['device']} ({env['device_name']}), {env['threads']} threads, torch {env['torch']}, "
+        f"AMX {'yes' if env['amx_tile'] else 'no'}, AVX512-BF16 {'yes' if env['avx512_bf16'] else 'no'}",
+        f"input {result.config.input_size}x{result.config.input_size}, batch 1, median of {result.config.repeats} "
+        f"after {result.config.warmup} warm-up; agreement on {result.config.scenes} synthetic scenes "
+        f"(top-1 IoU > {TOP1_MIN_IOU}, angle <= {TOP1_MAX_ANGLE_DEG:g} deg, need {AGREEMENT_MIN_FRACTION:.0%})",
+        "",
+    ]
+    header = (
+        f"{'network':<11} {'backend':<14} {'median ms':>9} {'p95 ms':>8} {'x eager':>7} {'top-1':>6} "
+        f"{'max |err| Q/cos/sin/w':>31} {'peak MiB':>8} {'setup s':>7}  note"
+    )
+    lines += [header, "-" * len(header)]
+    for network in (result.aegdn, *result.peers):
+        for row in network.results:
+            note = f"fell back: {row.fallback}" if row.fallback else ""
+            if row.requested != row.backend and not note:
+                note = f"asked {row.requested}"
+            lines.append(
+                f"{network.network:<11} {row.backend:<14} {row.median_ms:>9.2f} {row.p95_ms:>8.2f} "
+                f"{row.ratio_to_eager_fp32:>7.3f} {row.agreement.top1_fraction:>6.1%} "
+                f"{_errors(row.agreement.max_abs_error):>31} {row.peak_memory_mib:>8.0f} {row.setup_s:>7.1f}  {note}"
+            )
+        lines.append(
+            f"{network.network:<11} best: {network.best_backend} {network.best_ms:.2f} ms = "
+            f"{network.ratio_to_eager_fp32:.3f} x eager fp32 ({network.eager_fp32_ms:.2f} ms); "
+            f"{network.parameters:,} parameters, {network.macs / 1e9:.2f} G MACs; weights: {network.weights}"
+        )
+        lines.append("")
+    stages = result.stages
+    lines += [
+        f"AE-GDN pipeline: pre-processing {stages.preprocess_ms:.2f} ms (peak {stages.preprocess_peak_mib:.1f} MiB), "
+        f"post-processing {stages.postprocess_ms:.2f} ms (peak {stages.postprocess_peak_mib:.1f} MiB), "
+        f"whole pipeline {stages.pipeline_eager_fp32_ms:.2f} ms eager fp32 -> {stages.pipeline_best_ms:.2f} ms "
+        f"{result.aegdn.best_backend}",
+        f"process peak resident memory {result.process_peak_rss_mib:.0f} MiB",
+        *result.notes,
+    ]
+    return "\n".join(lines)

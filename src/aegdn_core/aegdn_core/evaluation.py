@@ -1,0 +1,293 @@
+"""Top-1 grasp accuracy by the rectangle metric (SPEC §5), and a picture grid of predictions.
+
+For each image: the detector's crop and :func:`~aegdn_core.preprocess.prepare_input` (the functions
+of live inference), one forward pass, :func:`~aegdn_core.postprocess.best_grasp` at the network size
+mapped back through the crop into ORIGINAL image pixels, and
+:func:`~aegdn_core.geometry.is_grasp_correct` against the sample's own rectangles in those pixels
+(exact polygon IoU) at each Jaccard threshold. Labels are never resized or cropped for the test,
+so a rectangle that the crop cuts is still scored whole.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+from tqdm import tqdm
+
+from aegdn_core.datasets import GraspDataset, GraspSample
+from aegdn_core.errors import AegdnError, DatasetError, InputError
+from aegdn_core.geometry import (
+    JACCARD_THRESHOLDS,
+    MAX_ANGLE_DIFFERENCE_RAD,
+    angle_difference_rad,
+    is_grasp_correct,
+    rectangle_iou,
+)
+from aegdn_core.grasp import DetectedGrasp, GraspRectangle, rectangle_corners
+from aegdn_core.model import ModelConfig
+from aegdn_core.pipeline import DetectorConfig, GraspDetector
+from aegdn_core.postprocess import best_grasp
+from aegdn_core.preprocess import prepare_input
+from aegdn_core.visualize import draw_grasp_rectangles
+
+__all__ = [
+    "DEFAULT_EVAL_BATCH_SIZE",
+    "GRID_TILE_PX",
+    "TRUTH_RGB",
+    "EvaluationResult",
+    "ImageEvaluation",
+    "evaluate",
+    "save_prediction_grid",
+    "threshold_key",
+]
+
+_LOG = logging.getLogger(__name__)
+
+DEFAULT_EVAL_BATCH_SIZE = 8
+GRID_TILE_PX = 256
+"""Side of one picture of the grid; images are scaled to fit it, keeping their aspect ratio."""
+GRID_IMAGES = 16
+TRUTH_RGB = (0, 200, 0)
+"""Ground-truth rectangles are drawn in this colour; predictions in :mod:`aegdn_core.visualize`'s colours."""
+_TRUTH_THICKNESS_PX = 1
+_LABEL_SCALE = 0.4
+_LABEL_ORIGIN_PX = (4, 14)
+_LABEL_RGB = (255, 255, 255)
+
+
+def threshold_key(threshold: float) -> str:
+    """The JSON key of a Jaccard threshold: two decimals, ``"0.25"``."""
+    return f"{threshold:.2f}"
+
+
+@dataclass(frozen=True)
+class ImageEvaluation:
+    """The top-1 result of one image."""
+
+    index: int
+    sample_id: str
+    object_id: str
+    prediction: DetectedGrasp
+    """The top-1 grasp in original image pixels."""
+    truth_count: int
+    correct: tuple[bool, ...]
+    """Per threshold of the result, in its order."""
+    best_iou: float
+    """Highest IoU with a truth whose angle is within the tolerance (0 if none is)."""
+
+
+@dataclass(frozen=True)
+class EvaluationResult:
+    """Counts and accuracies per Jaccard threshold, and every image's record."""
+
+    thresholds: tuple[float, ...]
+    images: int
+    correct: tuple[int, ...]
+    accuracy: tuple[float, ...]
+    """Fractions in ``[0, 1]``, per threshold."""
+    records: tuple[ImageEvaluation, ...]
+
+    @classmethod
+    def from_records(cls, records: Sequence[ImageEvaluation], thresholds: Sequence[float]) -> EvaluationResult:
+        """Totals of ``records`` (each scored at ``thresholds``)."""
+        if not records:
+            raise DatasetError("an evaluation needs at least one image")
+        correct = tuple(sum(record.correct[k] for record in records) for k in range(len(thresholds)))
+        return cls(
+            thresholds=tuple(thresholds),
+            images=len(records),
+            correct=correct,
+            accuracy=tuple(count / len(records) for count in correct),
+            records=tuple(records),
+        )
+
+    def accuracy_at(self, threshold: float) -> float:
+        """The accuracy at one of the result's thresholds."""
+        for known, accuracy in zip(self.thresholds, self.accuracy, strict=True):
+            if math.isclose(known, threshold):
+                return accuracy
+        raise InputError(f"threshold {threshold} was not evaluated; thresholds are {self.thresholds}")
+
+    def summary(self) -> dict[str, Any]:
+        """``{"images": N, "accuracy": {"0.25": a, ...}, "correct": {"0.25": n, ...}}``, JSON-ready."""
+        return {
+            "images": self.images,
+            "accuracy": {threshold_key(t): a for t, a in zip(self.thresholds, self.accuracy, strict=True)},
+            "correct": {threshold_key(t): c for t, c in zip(self.thresholds, self.correct, strict=True)},
+        }
+
+
+def _resolve(
+    model_or_detector: GraspDetector | nn.Module, detector_config: DetectorConfig | None
+) -> tuple[nn.Module, ModelConfig, DetectorConfig, torch.device]:
+    if isinstance(model_or_detector, GraspDetector):
+        detector = model_or_detector
+        return detector.model, detector.model_config, detector_config or detector.config, detector.device
+    model = model_or_detector
+    model_config = getattr(model, "config", None)
+    if not isinstance(model_config, ModelConfig):
+        raise InputError(
+            "a bare model must carry its ModelConfig as `.config` (as AEGDN does); wrap others in a GraspDetector"
+        )
+    parameter = next(iter(model.parameters()), None)
+    device = parameter.device if parameter is not None else torch.device("cpu")
+    return model, model_config, detector_config or DetectorConfig(), device
+
+
+def _best_iou(prediction: GraspRectangle, truths: Sequence[GraspRectangle]) -> float:
+    ious = [
+        rectangle_iou(prediction, truth)
+        for truth in truths
+        if angle_difference_rad(prediction.angle_rad, truth.angle_rad) <= MAX_ANGLE_DIFFERENCE_RAD
+    ]
+    return max(ious, default=0.0)
+
+
+def evaluate(
+    model_or_detector: GraspDetector | nn.Module,
+    dataset: GraspDataset,
+    indices: Sequence[int] | None = None,
+    detector_config: DetectorConfig | None = None,
+    thresholds: Sequence[float] = JACCARD_THRESHOLDS,
+    batch_size: int = DEFAULT_EVAL_BATCH_SIZE,
+    progress: bool = False,
+) -> EvaluationResult:
+    """Top-1 accuracy of a detector (or a bare :class:`~aegdn_core.model.AEGDN`) on ``indices``.
+
+    ``indices`` default to every sample. ``detector_config`` sets the crop and the decoding; by
+    default the detector's own (or :class:`DetectorConfig`'s defaults for a bare model). The model
+    runs in eval mode on its own device, in float32; its train/eval mode is restored afterwards.
+    """
+    model, model_config, config, device = _resolve(model_or_detector, detector_config)
+    chosen = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
+    if not chosen:
+        raise DatasetError("an evaluation needs at least one sample index")
+    if batch_size < 1:
+        raise InputError(f"batch_size must be at least 1, got {batch_size}")
+    records: list[ImageEvaluation] = []
+    was_training = model.training
+    model.eval()
+    try:
+        starts = range(0, len(chosen), batch_size)
+        for start in tqdm(starts, desc="evaluate", unit="batch", disable=not progress, leave=False):
+            batch_indices = chosen[start : start + batch_size]
+            samples = [dataset.load(index) for index in batch_indices]
+            crops = [config.crop_for(*s.depth_m.shape, model_config.input_size) for s in samples]
+            inputs = np.stack(
+                [
+                    prepare_input(s.rgb, s.depth_m, crop, model_config.modality)
+                    for s, crop in zip(samples, crops, strict=True)
+                ]
+            )
+            with torch.inference_mode():
+                outputs = model(torch.from_numpy(inputs).to(device))
+            maps = [o.float().cpu().numpy() for o in outputs]
+            for k, (index, sample, crop) in enumerate(zip(batch_indices, samples, crops, strict=True)):
+                grasp = best_grasp(*(m[k, 0] for m in maps), config=config.postprocess, crop=crop)
+                records.append(
+                    ImageEvaluation(
+                        index=index,
+                        sample_id=sample.sample_id,
+                        object_id=sample.object_id,
+                        prediction=grasp,
+                        truth_count=len(sample.rectangles),
+                        correct=tuple(is_grasp_correct(grasp.rectangle, sample.rectangles, t) for t in thresholds),
+                        best_iou=_best_iou(grasp.rectangle, sample.rectangles),
+                    )
+                )
+    finally:
+        model.train(was_training)
+    result = EvaluationResult.from_records(records, thresholds)
+    _LOG.debug("evaluated %d images: %s", result.images, result.summary()["accuracy"])
+    return result
+
+
+def _draw_truths(image: NDArray[np.uint8], rectangles: Sequence[GraspRectangle]) -> NDArray[np.uint8]:
+    result = image.copy()
+    # Crisp (not anti-aliased) lines keep the truths exactly in their colour, apart from the predictions.
+    polygons = [np.round(rectangle_corners(rect)).astype(np.int32).reshape(-1, 1, 2) for rect in rectangles]
+    cv2.polylines(result, polygons, isClosed=True, color=TRUTH_RGB, thickness=_TRUTH_THICKNESS_PX, lineType=cv2.LINE_8)
+    return result
+
+
+def _scaled(rect: GraspRectangle, scale: float, offset_xy: tuple[int, int]) -> GraspRectangle:
+    # Pixel centres on integers: a point maps as (x + 0.5) * scale - 0.5, as cv2.resize does.
+    return GraspRectangle(
+        center_x=(rect.center_x + 0.5) * scale - 0.5 + offset_xy[0],
+        center_y=(rect.center_y + 0.5) * scale - 0.5 + offset_xy[1],
+        angle_rad=rect.angle_rad,
+        opening_px=rect.opening_px * scale,
+        jaw_px=rect.jaw_px * scale,
+    )
+
+
+def _tile(
+    sample: GraspSample, prediction: DetectedGrasp, truths: Sequence[GraspRectangle], tile_px: int
+) -> NDArray[np.uint8]:
+    height, width = sample.rgb.shape[:2]
+    scale = tile_px / max(height, width)
+    new_w, new_h = max(1, round(width * scale)), max(1, round(height * scale))
+    offset = ((tile_px - new_w) // 2, (tile_px - new_h) // 2)
+    tile = np.zeros((tile_px, tile_px, 3), np.uint8)
+    tile[offset[1] : offset[1] + new_h, offset[0] : offset[0] + new_w] = cv2.resize(
+        sample.rgb, (new_w, new_h), interpolation=cv2.INTER_AREA
+    )
+    tile = _draw_truths(tile, [_scaled(rect, scale, offset) for rect in truths])
+    moved = DetectedGrasp(_scaled(prediction.rectangle, scale, offset), prediction.quality)
+    tile = draw_grasp_rectangles(tile, [moved])
+    cv2.putText(
+        tile, sample.sample_id, _LABEL_ORIGIN_PX, cv2.FONT_HERSHEY_SIMPLEX, _LABEL_SCALE, _LABEL_RGB, 1, cv2.LINE_AA
+    )
+    return tile
+
+
+def save_prediction_grid(
+    path: str | os.PathLike[str],
+    samples: Sequence[GraspSample],
+    predictions: Sequence[DetectedGrasp | GraspRectangle],
+    truths: Sequence[Sequence[GraspRectangle]],
+    n: int = GRID_IMAGES,
+    tile_px: int = GRID_TILE_PX,
+) -> Path:
+    """Write a PNG grid of the first ``n`` images: truths in :data:`TRUTH_RGB`, the prediction on top.
+
+    ``predictions[i]`` and ``truths[i]`` are in the original pixels of ``samples[i]``. Returns the path.
+    """
+    if not len(samples) == len(predictions) == len(truths):
+        raise InputError(
+            f"samples, predictions and truths differ in length: {len(samples)}, {len(predictions)}, {len(truths)}"
+        )
+    count = min(n, len(samples))
+    if count < 1:
+        raise InputError("a prediction grid needs at least one image")
+    if tile_px < 1:
+        raise InputError(f"tile_px must be positive, got {tile_px}")
+    tiles = []
+    for sample, prediction, truth in zip(samples[:count], predictions[:count], truths[:count], strict=True):
+        grasp = prediction if isinstance(prediction, DetectedGrasp) else DetectedGrasp(prediction, 1.0)
+        tiles.append(_tile(sample, grasp, truth, tile_px))
+    columns = math.ceil(math.sqrt(count))
+    rows = math.ceil(count / columns)
+    grid = np.zeros((rows * tile_px, columns * tile_px, 3), np.uint8)
+    for k, tile in enumerate(tiles):
+        row, column = divmod(k, columns)
+        grid[row * tile_px : (row + 1) * tile_px, column * tile_px : (column + 1) * tile_px] = tile
+    target = Path(path)
+    try:
+        written = cv2.imwrite(str(target), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
+    except cv2.error as err:
+        raise AegdnError(f"cannot write prediction grid {target}: {err}") from err
+    if not written:
+        raise AegdnError(f"cannot write prediction grid {target}")
+    return target

@@ -1,0 +1,543 @@
+"""The grasp detector node: aligned colour and depth in, ranked 6-DoF grasps in the base frame out.
+
+Colour and depth are paired by stamp; the newest pair waits in a one-item slot and a guard condition
+wakes the inference callback (its own mutually exclusive callback group), which takes from the slot,
+so frames the network cannot keep up with are skipped and counted, never queued. Each pair is
+converted (``np.frombuffer``, no per-pixel copies), checked, given the camera pose at its stamp
+(eye-in-hand: hand pose history x calibration; otherwise a fixed transform) and handed to
+:class:`aegdn_core.pipeline.GraspDetector`. Every bad input is reported by kind: a rate-limited log
+line and a diagnostic status; the next good frame is served as usual. The ``~/detect`` service
+(reentrant group) answers with the grasps of the next usable frame set.
+Topics, parameters and frame conventions: ``src/aegdn_ros/README.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any, NamedTuple
+
+import numpy as np
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from numpy.typing import NDArray
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import Header
+from visualization_msgs.msg import MarkerArray
+
+from aegdn_core.camera import CAMERA_FRAME, CameraIntrinsics
+from aegdn_core.errors import CheckpointError, InputError
+from aegdn_core.pipeline import Detection, GraspDetector
+from aegdn_core.pose_history import PoseHistory
+from aegdn_core.visualize import render_detection
+from aegdn_interfaces.msg import GraspArray
+from aegdn_interfaces.srv import Detect
+from aegdn_ros.conversions import (
+    array_to_image,
+    camera_info_to_intrinsics,
+    color_to_rgb,
+    depth_to_metres,
+    pose_to_matrix,
+    time_to_ns,
+)
+from aegdn_ros.detector_params import (
+    PARAMETER_NAMES,
+    DetectorNodeConfig,
+    ParameterError,
+    check_against_checkpoint,
+    config_from_values,
+    declare_detector_parameters,
+    parameter_values,
+    validate_parameter_changes,
+)
+from aegdn_ros.diagnostics import Level, PipelineDiagnostics, ThrottledErrorLog
+from aegdn_ros.errors import ConversionError
+from aegdn_ros.grasp_messages import best_grasp_pose, detection_to_grasp_array, grasp_markers
+from aegdn_ros.sync import ApproximatePairer, LatestSlot, Pair
+
+__all__ = [
+    "CAMERA_INFO_TOPIC",
+    "COLOR_TOPIC",
+    "DEPTH_TOPIC",
+    "DETECT_SERVICE",
+    "DetectorNode",
+    "ProblemKind",
+    "load_detector",
+    "main",
+]
+
+NODE_NAME = "detector"
+COLOR_TOPIC = "camera/color/image_raw"
+DEPTH_TOPIC = "camera/aligned_depth_to_color/image_raw"
+CAMERA_INFO_TOPIC = "camera/color/camera_info"
+HAND_POSE_TOPIC = "hand_pose"
+GRASP_POSE_TOPIC = "grasp_pose"
+GRASPS_TOPIC = "grasps"
+MARKERS_TOPIC = "grasp_markers"
+DEBUG_IMAGE_TOPIC = "~/debug_image"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+DETECT_SERVICE = "~/detect"
+
+OUTPUT_QUEUE_DEPTH = 10
+MAX_WAITING_REQUESTS = 3
+"""~/detect calls that may wait at once; each holds an executor thread while it waits."""
+EXECUTOR_THREADS = MAX_WAITING_REQUESTS + 3
+"""Enough that waiting service calls never starve the sensor callbacks and the inference callback."""
+SHUTDOWN_WAIT_S = 5.0
+"""At shutdown, how long to wait for a frame in progress to finish."""
+_EXECUTOR_DRAIN_S = 0.1
+_NS_PER_S = 1e-9
+
+
+class ProblemKind(StrEnum):
+    """What went wrong; each kind is logged at most once per ``error_log_period``."""
+
+    COLOR_IMAGE = "colour image"
+    DEPTH_IMAGE = "depth image"
+    IMAGE_SIZE = "image size"
+    DEPTH_VALUES = "depth values"
+    CAMERA_INFO = "camera info"
+    HAND_POSE = "hand pose"
+    GRASP_DEPTH = "grasp depth"
+    FRAME = "frame"
+    INTERNAL = "internal error"
+
+
+_WARNINGS = frozenset({ProblemKind.GRASP_DEPTH})
+"""Kinds that still let the frame through (as a warning); the others cost the frame its output."""
+
+
+class _FrameError(Exception):
+    """Internal: the frame set cannot be used, for a reason of ``kind``."""
+
+    def __init__(self, kind: ProblemKind, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+@dataclass(frozen=True)
+class _FrameSet:
+    color: Image
+    depth: Image
+    seq: int
+    arrived_s: float
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """Config and the detector built from it, swapped as one reference when parameters change."""
+
+    config: DetectorNodeConfig
+    detector: GraspDetector
+
+
+class _Result(NamedTuple):
+    detection: Detection
+    grasps: GraspArray
+    rgb: NDArray[np.uint8]
+
+
+@dataclass
+class _Waiter:
+    """One ~/detect call waiting for a frame set newer than ``after_seq``."""
+
+    after_seq: int
+    event: threading.Event = field(default_factory=threading.Event)
+    grasps: GraspArray | None = None
+    last_problem: str = ""
+
+
+def _check_device(device: str) -> None:
+    if not device.startswith("cuda"):
+        return
+    if not torch.cuda.is_available():
+        raise ParameterError(
+            f"parameter 'device' is {device!r} but torch {torch.__version__} finds no CUDA device; "
+            "set device:=cpu (the node does not fall back by itself)"
+        )
+    index = int(device.partition(":")[2] or 0)
+    if index >= torch.cuda.device_count():
+        raise ParameterError(f"parameter 'device' is {device!r} but only {torch.cuda.device_count()} CUDA device(s)")
+
+
+def load_detector(config: DetectorNodeConfig) -> GraspDetector:
+    """The pipeline for ``config``; a :class:`ParameterError` names the parameter at fault."""
+    _check_device(config.device)
+    try:
+        detector = GraspDetector.from_checkpoint(config.weights_path, config.detector_config(), config.device)
+    except CheckpointError as err:
+        hint = "" if config.weights else " (weights is empty, meaning the shipped default; pass weights:=<checkpoint>)"
+        raise ParameterError(f"parameter 'weights': {err}{hint}") from err
+    check_against_checkpoint(config, detector.model_config)
+    return detector
+
+
+def _sensor_qos(config: DetectorNodeConfig) -> QoSProfile:
+    reliability = ReliabilityPolicy.RELIABLE if config.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=config.qos_depth,
+        reliability=reliability,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def _check_frame(rgb: NDArray[np.uint8], depth_m: NDArray[np.float32], encoding: str, K: CameraIntrinsics) -> None:
+    height, width = depth_m.shape
+    if rgb.shape[:2] != depth_m.shape:
+        raise _FrameError(
+            ProblemKind.IMAGE_SIZE,
+            f"colour image is {rgb.shape[1]}x{rgb.shape[0]} but depth image is {width}x{height}; "
+            "subscribe to depth aligned to colour",
+        )
+    if (K.width, K.height) != (width, height):
+        raise _FrameError(
+            ProblemKind.CAMERA_INFO, f"camera info is for {K.width}x{K.height} but the images are {width}x{height}"
+        )
+    if not np.isfinite(depth_m).any():
+        invalid = "0 (no return)" if encoding == "16UC1" else "NaN, zero or negative"
+        raise _FrameError(
+            ProblemKind.DEPTH_VALUES, f"depth image ({encoding}, {width}x{height}) has no valid pixel: all {invalid}"
+        )
+
+
+class DetectorNode(Node):
+    """AE-GDN grasp detection on an RGB-D camera; see the module docstring and the package README."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        declare_detector_parameters(self)
+        config = config_from_values(parameter_values(self))
+        self._settings = _Settings(config, load_detector(config))
+        self._pairer: ApproximatePairer[Image, Image] = ApproximatePairer(
+            slop_ns=round(config.sync_slop_s / _NS_PER_S), queue_size=config.qos_depth
+        )
+        self._slot: LatestSlot[_FrameSet] = LatestSlot()
+        self._last_seq = 0  # written by the sensor callbacks only (one mutually exclusive group)
+        self._hand_poses = PoseHistory(config.hand_pose_tolerance_s)
+        self._hand_lock = threading.Lock()
+        self._camera_info: CameraInfo | None = None
+        self._waiters: list[_Waiter] = []
+        self._waiters_lock = threading.Lock()
+        self._closing = False
+        self._inference_lock = threading.Lock()
+        self._diagnostics = PipelineDiagnostics(self.get_fully_qualified_name(), hardware_id=self.get_name())
+        self._error_log = ThrottledErrorLog(config.error_log_period_s)
+        self._create_interfaces(config)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+        self.get_logger().info(self._start_up_line())
+
+    @property
+    def config(self) -> DetectorNodeConfig:
+        """The settings in force (they change when a parameter is set)."""
+        return self._settings.config
+
+    # --- set-up -----------------------------------------------------------------------------------
+
+    def _create_interfaces(self, config: DetectorNodeConfig) -> None:
+        sensor_qos = _sensor_qos(config)
+        self._color_sub = self.create_subscription(Image, COLOR_TOPIC, self._on_color, sensor_qos)
+        self._depth_sub = self.create_subscription(Image, DEPTH_TOPIC, self._on_depth, sensor_qos)
+        self._info_sub = self.create_subscription(CameraInfo, CAMERA_INFO_TOPIC, self._on_camera_info, sensor_qos)
+        self._hand_sub = (
+            self.create_subscription(PoseStamped, HAND_POSE_TOPIC, self._on_hand_pose, sensor_qos)
+            if config.eye_in_hand
+            else None
+        )
+        self._grasp_pose_pub = self.create_publisher(PoseStamped, GRASP_POSE_TOPIC, OUTPUT_QUEUE_DEPTH)
+        self._grasps_pub = self.create_publisher(GraspArray, GRASPS_TOPIC, OUTPUT_QUEUE_DEPTH)
+        self._markers_pub = self.create_publisher(MarkerArray, MARKERS_TOPIC, OUTPUT_QUEUE_DEPTH)
+        self._debug_pub = self.create_publisher(Image, DEBUG_IMAGE_TOPIC, OUTPUT_QUEUE_DEPTH)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, OUTPUT_QUEUE_DEPTH)
+        # Triggered for each new frame set: inference runs on events, in its own group, with no polling.
+        self._frame_ready = self.create_guard_condition(
+            self._on_frame_ready, callback_group=MutuallyExclusiveCallbackGroup()
+        )
+        self.create_timer(config.diagnostic_period_s, self._on_diagnostics_timer)
+        self.create_service(Detect, DETECT_SERVICE, self._on_detect, callback_group=ReentrantCallbackGroup())
+
+    def _start_up_line(self) -> str:
+        config, model = self._settings.config, self._settings.detector.model_config
+        pose = (
+            f"eye-in-hand: hand pose on {self._hand_sub.topic_name} x hand_camera_transform "
+            f"{list(config.hand_camera_transform)}"
+            if self._hand_sub is not None
+            else f"fixed camera at base_camera_transform {list(config.base_camera_transform)}"
+        )
+        return (
+            f"detector ready: weights {config.weights_path} ({model.modality}, {model.input_size} px input, "
+            f"{model.dense_layers} dense layers), device {config.device}; colour {self._color_sub.topic_name}, "
+            f"depth {self._depth_sub.topic_name}, camera info {self._info_sub.topic_name} "
+            f"(QoS {config.qos_reliability}, depth {config.qos_depth}); {pose}; grasps in frame "
+            f"'{config.base_frame}' on {self._grasp_pose_pub.topic_name}, {self._grasps_pub.topic_name}, "
+            f"{self._markers_pub.topic_name}; service {self.resolve_service_name(DETECT_SERVICE)}"
+        )
+
+    # --- sensor callbacks (default mutually exclusive group) --------------------------------------
+
+    def _on_color(self, msg: Image) -> None:
+        self._diagnostics.input_received("colour", time.monotonic())
+        self._offer(self._pairer.add_first(time_to_ns(msg.header.stamp), msg))
+
+    def _on_depth(self, msg: Image) -> None:
+        self._diagnostics.input_received("depth", time.monotonic())
+        self._offer(self._pairer.add_second(time_to_ns(msg.header.stamp), msg))
+
+    def _offer(self, pair: Pair[Image, Image] | None) -> None:
+        if pair is None:
+            return
+        now_s = time.monotonic()
+        self._diagnostics.input_received("frame sets", now_s)
+        self._last_seq += 1
+        self._slot.put(_FrameSet(pair.first, pair.second, self._last_seq, now_s))
+        self._frame_ready.trigger()
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        self._camera_info = msg  # checked when a frame uses it, so a bad one is reported per frame
+
+    def _on_hand_pose(self, msg: PoseStamped) -> None:
+        base_frame = self._settings.config.base_frame
+        if msg.header.frame_id and msg.header.frame_id != base_frame:
+            message = f"hand pose in frame {msg.header.frame_id!r}, not {base_frame!r}: ignored"
+            self._report(ProblemKind.HAND_POSE, message, rejected_frame=False)
+            return
+        try:
+            T_base_hand = pose_to_matrix(msg.pose)
+        except ConversionError as err:
+            self._report(ProblemKind.HAND_POSE, f"hand pose ignored: {err}", rejected_frame=False)
+            return
+        with self._hand_lock:
+            self._hand_poses.add(time_to_ns(msg.header.stamp) * _NS_PER_S, T_base_hand)
+
+    # --- inference (own mutually exclusive group) -------------------------------------------------
+
+    def _on_frame_ready(self) -> None:
+        with self._inference_lock:
+            frame = None if self._closing else self._slot.take()
+            if frame is not None:
+                self._process(frame)
+
+    def _process(self, frame: _FrameSet) -> None:
+        settings = self._settings
+        try:
+            result = self._detect(frame, settings)
+            self._publish(frame, result, settings.config)
+        except _FrameError as rejection:
+            self._fail(rejection.kind, str(rejection))
+            return
+        except Exception as err:  # last resort: one bad frame must never end the node
+            if self.context.ok():  # otherwise Ctrl-C ended the context while this frame was in flight
+                self._fail(ProblemKind.INTERNAL, f"{type(err).__name__}: {err}")
+            return
+        self._answer_waiters(frame.seq, result.grasps)
+
+    def _detect(self, frame: _FrameSet, settings: _Settings) -> _Result:
+        config = settings.config
+        intrinsics = self._intrinsics()
+        try:
+            rgb = color_to_rgb(frame.color)
+        except ConversionError as err:
+            raise _FrameError(ProblemKind.COLOR_IMAGE, str(err)) from err
+        try:
+            depth_m = depth_to_metres(frame.depth)
+        except ConversionError as err:
+            raise _FrameError(ProblemKind.DEPTH_IMAGE, str(err)) from err
+        _check_frame(rgb, depth_m, frame.depth.encoding, intrinsics)
+        T_base_camera = self._camera_pose(time_to_ns(frame.color.header.stamp) * _NS_PER_S, config)
+        camera_frame = frame.color.header.frame_id or CAMERA_FRAME
+        try:
+            detection = settings.detector.detect(
+                rgb, depth_m, intrinsics, T_base_camera, config.base_frame, camera_frame
+            )
+        except InputError as err:
+            raise _FrameError(ProblemKind.FRAME, f"frame refused by the detector: {err}") from err
+        self._report_skipped_grasps(detection)
+        header = Header(stamp=frame.color.header.stamp, frame_id=config.base_frame)
+        return _Result(detection, detection_to_grasp_array(detection, header), rgb)
+
+    def _intrinsics(self) -> CameraIntrinsics:
+        info = self._camera_info
+        if info is None:
+            raise _FrameError(ProblemKind.CAMERA_INFO, f"no CameraInfo received on {self._info_sub.topic_name} yet")
+        try:
+            return camera_info_to_intrinsics(info)
+        except ConversionError as err:
+            raise _FrameError(ProblemKind.CAMERA_INFO, str(err)) from err
+
+    def _camera_pose(self, stamp_s: float, config: DetectorNodeConfig) -> NDArray[np.float64]:
+        if not config.eye_in_hand:
+            return config.T_base_camera_fixed
+        with self._hand_lock:
+            try:
+                lookup = self._hand_poses.lookup(stamp_s)
+            except InputError as err:
+                message = f"no hand pose for the image at {stamp_s:.3f} s: {err}"
+                raise _FrameError(ProblemKind.HAND_POSE, message) from err
+        return lookup.T @ config.T_hand_camera
+
+    def _report_skipped_grasps(self, detection: Detection) -> None:
+        skipped = [c for c in detection.candidates if c.in_camera is None]
+        if skipped:
+            self._report(
+                ProblemKind.GRASP_DEPTH,
+                f"{len(skipped)} of {len(detection.candidates)} grasps skipped: {skipped[0].rejection}",
+                rejected_frame=False,
+            )
+
+    def _publish(self, frame: _FrameSet, result: _Result, config: DetectorNodeConfig) -> None:
+        self._grasps_pub.publish(result.grasps)
+        best = best_grasp_pose(result.grasps)
+        if best is not None:
+            self._grasp_pose_pub.publish(best)
+        self._markers_pub.publish(grasp_markers(result.grasps))
+        if config.publish_debug_image:
+            picture = render_detection(
+                result.rgb,
+                result.detection.quality_map,
+                result.detection.crop,
+                [c.image for c in result.detection.candidates],
+            )
+            self._debug_pub.publish(array_to_image(picture, "rgb8", frame.color.header))
+        stamp_age_s = (self.get_clock().now().nanoseconds - time_to_ns(frame.color.header.stamp)) * _NS_PER_S
+        self._diagnostics.frame_processed(
+            result.detection.inference_s, time.monotonic() - frame.arrived_s, stamp_age_s, len(result.grasps.grasps)
+        )
+
+    # --- problems ---------------------------------------------------------------------------------
+
+    def _fail(self, kind: ProblemKind, message: str) -> None:
+        self._report(kind, message)
+        with self._waiters_lock:
+            for waiter in self._waiters:
+                waiter.last_problem = f"[{kind}] {message}"
+
+    def _report(self, kind: ProblemKind, message: str, rejected_frame: bool = True) -> None:
+        now_s = time.monotonic()
+        level = Level.WARN if kind in _WARNINGS else Level.ERROR
+        problem = self._diagnostics.problem(kind.value, level, message, now_s, rejected_frame)
+        decision = self._error_log.admit(kind.value, now_s)
+        if not decision.emit:
+            return
+        held_back = f" ({decision.suppressed} more held back since the last such line)" if decision.suppressed else ""
+        # Two call sites: rclpy refuses one call site logging at two severities.
+        if level == Level.WARN:
+            self.get_logger().warning(problem.text + held_back)
+        else:
+            self.get_logger().error(problem.text + held_back)
+
+    def _on_diagnostics_timer(self) -> None:
+        counters = {
+            "frame sets skipped (newest wins)": self._slot.skipped,
+            "images left unpaired": self._pairer.unmatched_dropped,
+        }
+        report = self._diagnostics.report(self.get_clock().now().to_msg(), time.monotonic(), counters)
+        self._diagnostics_pub.publish(report)
+
+    # --- ~/detect (reentrant group) ---------------------------------------------------------------
+
+    def _on_detect(self, request: Detect.Request, response: Detect.Response) -> Detect.Response:
+        timeout_s = float(request.timeout_s)
+        if not (math.isfinite(timeout_s) and timeout_s > 0.0):
+            response.success, response.message = False, f"timeout_s must be positive, got {timeout_s}"
+            return response
+        waiter = self._add_waiter()
+        if waiter is None:
+            response.success, response.message = False, f"busy: {MAX_WAITING_REQUESTS} requests are already waiting"
+            return response
+        waiter.event.wait(timeout_s)
+        with self._waiters_lock:
+            self._waiters.remove(waiter)
+        if waiter.grasps is not None:
+            response.success, response.grasps = True, waiter.grasps
+            response.message = f"{len(waiter.grasps.grasps)} grasps"
+        else:
+            reason = "node shutting down" if self._closing else f"no usable frame set within {timeout_s:.2f} s"
+            response.success = False
+            response.message = reason + (f"; last problem: {waiter.last_problem}" if waiter.last_problem else "")
+        return response
+
+    def _add_waiter(self) -> _Waiter | None:
+        with self._waiters_lock:
+            if len(self._waiters) >= MAX_WAITING_REQUESTS or self._closing:
+                return None
+            waiter = _Waiter(after_seq=self._last_seq)
+            self._waiters.append(waiter)
+            return waiter
+
+    def _answer_waiters(self, seq: int, grasps: GraspArray) -> None:
+        with self._waiters_lock:
+            for waiter in self._waiters:
+                if seq > waiter.after_seq and not waiter.event.is_set():
+                    waiter.grasps = grasps
+                    waiter.event.set()
+
+    def prepare_shutdown(self, timeout_s: float = SHUTDOWN_WAIT_S) -> None:
+        """Stop taking frames, release waiting ~/detect calls ("node shutting down"), finish the frame in hand."""
+        with self._waiters_lock:
+            self._closing = True
+            for waiter in self._waiters:
+                waiter.event.set()
+        if self._inference_lock.acquire(timeout=timeout_s):
+            self._inference_lock.release()
+
+    # --- parameters -------------------------------------------------------------------------------
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        changes = {p.name: p.value for p in parameters if p.name in PARAMETER_NAMES}
+        reason = validate_parameter_changes(parameter_values(self), changes) if changes else ""
+        return SetParametersResult(successful=not reason, reason=reason)
+
+    def _on_parameters_set(self, parameters: list[Parameter]) -> None:
+        names = sorted(p.name for p in parameters if p.name in PARAMETER_NAMES)
+        if not names:
+            return
+        config = config_from_values(parameter_values(self))
+        old = self._settings.detector
+        detector = GraspDetector(old.model, old.model_config, config.detector_config(), config.device)
+        self._settings = _Settings(config, detector)
+        self._pairer.slop_ns = round(config.sync_slop_s / _NS_PER_S)
+        with self._hand_lock:
+            self._hand_poses.tolerance_s = config.hand_pose_tolerance_s
+        self._error_log.period_s = config.error_log_period_s
+        self.get_logger().info(f"parameters changed: {', '.join(names)}")
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the detector until Ctrl-C; exit status 1 with one FATAL line when its parameters are unusable."""
+    rclpy.init(args=args)
+    executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+    node: DetectorNode | None = None
+    status = 0
+    try:
+        node = DetectorNode()
+        executor.add_node(node)
+        executor.spin()
+    except ParameterError as err:
+        get_logger(NODE_NAME).fatal(f"cannot start: {err}")
+        status = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.prepare_shutdown()
+        executor.shutdown()
+        # rclpy 7.1's Executor.shutdown does not wait for callbacks already handed to its threads; let
+        # them finish before their subscriptions are destroyed, or each prints "exception never retrieved".
+        time.sleep(_EXECUTOR_DRAIN_S)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status

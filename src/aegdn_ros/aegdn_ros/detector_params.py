@@ -1,0 +1,452 @@
+"""The detector node's parameters: declared once with descriptors, read into a frozen config, validated purely.
+
+Every parameter is described by a :class:`ParameterSpec` in :data:`PARAMETER_SPECS`; the node declares
+them with :func:`declare_detector_parameters` and turns their values into a :class:`DetectorNodeConfig`
+with :func:`config_from_values`, the one validation function. The same function checks a change at run
+time (:func:`validate_parameter_changes`, wired through ``add_on_set_parameters_callback``), so a value
+the node refuses at start-up is also refused later. Parameters that fix the network, the device or the
+subscriptions are read-only: they take effect only at start-up.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterException
+from rclpy.node import Node
+
+from aegdn_core.camera import matrix_from_xyz_quat
+from aegdn_core.errors import InputError
+from aegdn_core.model import INPUT_SIZE_MULTIPLE_PX, ModelConfig
+from aegdn_core.pipeline import DetectorConfig, default_weights_path
+from aegdn_core.postprocess import PostprocessConfig
+
+__all__ = [
+    "MODALITIES",
+    "PARAMETER_NAMES",
+    "PARAMETER_SPECS",
+    "QOS_RELIABILITIES",
+    "DetectorNodeConfig",
+    "ParameterError",
+    "ParameterSpec",
+    "check_against_checkpoint",
+    "config_from_values",
+    "declare_detector_parameters",
+    "default_values",
+    "descriptor_for",
+    "parameter_values",
+    "validate_parameter_changes",
+]
+
+MODALITIES = ("depth", "rgb", "rgbd")
+QOS_RELIABILITIES = ("best_effort", "reliable")
+_DEVICE_PATTERN = re.compile(r"cpu|cuda(:\d+)?")
+_POSE_LENGTH = 7
+_IDENTITY_POSE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+_MAX_INPUT_SIZE_PX = 1200
+_MAX_IMAGE_SIDE_PX = 8192
+_LOWEST_QUALITY_THRESHOLD = -1e9
+
+ParameterValue = bool | int | float | str | list[int] | list[float]
+
+
+class ParameterError(ValueError):
+    """A parameter value the detector cannot use; the message names the parameter."""
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One parameter: name, default, description and the range rclpy enforces before our validation."""
+
+    name: str
+    default: ParameterValue
+    description: str
+    read_only: bool = False
+    integer_range: tuple[int, int, int] | None = None
+    """``(from, to, step)``, inclusive."""
+    float_range: tuple[float, float] | None = None
+    """``(from, to)``, inclusive."""
+    constraints: str = ""
+    dynamic_typing: bool = False
+    """Accept integers where floats are meant (a pose written ``[0, 0, 1, 0, 0, 0, 1]``)."""
+
+
+PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
+    ParameterSpec(
+        "weights",
+        "",
+        f"Checkpoint in the aegdn format (safetensors). Empty: the shipped weights, {default_weights_path()}.",
+        read_only=True,
+    ),
+    ParameterSpec(
+        "modality",
+        "",
+        "Network input: depth, rgb or rgbd. Empty: the checkpoint's; otherwise it must equal the checkpoint's.",
+        read_only=True,
+        constraints="one of '', depth, rgb, rgbd",
+    ),
+    ParameterSpec("device", "cpu", "Torch device for inference.", read_only=True, constraints="cpu, cuda or cuda:N"),
+    ParameterSpec(
+        "input_size",
+        0,
+        "Network input side in pixels. 0: the checkpoint's; otherwise it must equal the checkpoint's.",
+        read_only=True,
+        integer_range=(0, _MAX_INPUT_SIZE_PX, INPUT_SIZE_MULTIPLE_PX),
+    ),
+    ParameterSpec(
+        "crop_size",
+        0,
+        "Side in pixels of the square centre crop fed to the network. 0: the largest square that fits.",
+        integer_range=(0, _MAX_IMAGE_SIDE_PX, 1),
+    ),
+    ParameterSpec(
+        "crop_offset",
+        [0, 0],
+        "[dx, dy] pixels by which the centre crop is moved (kept inside the image).",
+        constraints="two integers",
+    ),
+    ParameterSpec(
+        "roi",
+        [0, 0, 0, 0],
+        "Region of interest [x, y, width, height] in pixels; the largest square centred in it is used "
+        "instead of the centre crop. Width or height 0: no region of interest.",
+        constraints="four non-negative integers",
+    ),
+    ParameterSpec(
+        "depth_radius",
+        5,
+        "Half-size in pixels of the window whose median valid depth is a grasp's depth.",
+        integer_range=(0, 50, 1),
+    ),
+    ParameterSpec(
+        "quality_threshold",
+        0.2,
+        "Grasps need a quality above this. Negative values accept every peak (for untrained test weights).",
+        float_range=(_LOWEST_QUALITY_THRESHOLD, 1.0),
+    ),
+    ParameterSpec("max_grasps", 5, "At most this many grasps per frame, best first.", integer_range=(1, 100, 1)),
+    ParameterSpec(
+        "min_peak_distance",
+        20,
+        "Minimum distance between two grasps, in network-input pixels (Chebyshev).",
+        integer_range=(1, _MAX_INPUT_SIZE_PX, 1),
+    ),
+    ParameterSpec(
+        "sync_slop",
+        0.03,
+        "Colour and depth images pair up when their stamps differ by at most this many seconds.",
+        float_range=(0.0, 1.0),
+    ),
+    ParameterSpec(
+        "qos_depth",
+        5,
+        "History depth of the sensor subscriptions (colour, depth, camera info, hand pose).",
+        read_only=True,
+        integer_range=(1, 100, 1),
+    ),
+    ParameterSpec(
+        "qos_reliability",
+        "best_effort",
+        "Reliability of the sensor subscriptions. best_effort also receives from reliable publishers.",
+        read_only=True,
+        constraints="best_effort or reliable",
+    ),
+    ParameterSpec("publish_debug_image", False, "Publish ~/debug_image: grasps and quality map over the colour image."),
+    ParameterSpec(
+        "eye_in_hand",
+        True,
+        "true: the camera rides on the hand (pose from hand_pose and hand_camera_transform); "
+        "false: a fixed camera at base_camera_transform.",
+        read_only=True,
+    ),
+    ParameterSpec(
+        "hand_camera_transform",
+        list(_IDENTITY_POSE),
+        "Eye-in-hand calibration, hand -> camera optical frame: [x, y, z, qx, qy, qz, qw] (metres).",
+        constraints="seven numbers, quaternion non-zero",
+        dynamic_typing=True,
+    ),
+    ParameterSpec(
+        "base_camera_transform",
+        list(_IDENTITY_POSE),
+        "Fixed camera: the optical frame's pose in base_frame, [x, y, z, qx, qy, qz, qw] (metres).",
+        constraints="seven numbers, quaternion non-zero",
+        dynamic_typing=True,
+    ),
+    ParameterSpec("base_frame", "base_link", "Frame of the published grasps; hand_pose must be expressed in it."),
+    ParameterSpec(
+        "hand_pose_tolerance",
+        0.05,
+        "A frame needs a hand pose within this many seconds of its stamp (interpolated between two).",
+        float_range=(0.0, 1.0),
+    ),
+    ParameterSpec(
+        "diagnostic_period",
+        1.0,
+        "Seconds between two DiagnosticArray messages on /diagnostics.",
+        read_only=True,
+        float_range=(0.05, 60.0),
+    ),
+    ParameterSpec(
+        "error_log_period",
+        5.0,
+        "Each kind of problem is logged at most once per this many seconds (repeats are counted).",
+        float_range=(0.0, 600.0),
+    ),
+)
+
+_SPECS_BY_NAME = {spec.name: spec for spec in PARAMETER_SPECS}
+PARAMETER_NAMES = frozenset(_SPECS_BY_NAME)
+
+
+@dataclass(frozen=True)
+class DetectorNodeConfig:
+    """The detector node's settings, checked; built only by :func:`config_from_values`."""
+
+    weights: str
+    modality: str
+    device: str
+    input_size: int
+    crop_size_px: int
+    crop_offset_xy: tuple[int, int]
+    roi_xywh: tuple[int, int, int, int] | None
+    depth_radius_px: int
+    quality_threshold: float
+    max_grasps: int
+    min_peak_distance_px: int
+    sync_slop_s: float
+    qos_depth: int
+    qos_reliability: str
+    publish_debug_image: bool
+    eye_in_hand: bool
+    hand_camera_transform: tuple[float, ...]
+    base_camera_transform: tuple[float, ...]
+    base_frame: str
+    hand_pose_tolerance_s: float
+    diagnostic_period_s: float
+    error_log_period_s: float
+
+    @property
+    def weights_path(self) -> Path:
+        """The checkpoint to load: ``weights``, or the shipped weights when it is empty."""
+        return Path(self.weights).expanduser() if self.weights else default_weights_path()
+
+    @property
+    def T_hand_camera(self) -> NDArray[np.float64]:  # noqa: N802 - named by its frames
+        """``[4, 4]`` hand -> camera optical frame."""
+        return matrix_from_xyz_quat(self.hand_camera_transform)
+
+    @property
+    def T_base_camera_fixed(self) -> NDArray[np.float64]:  # noqa: N802 - named by its frames
+        """``[4, 4]`` pose of a fixed camera's optical frame in ``base_frame``."""
+        return matrix_from_xyz_quat(self.base_camera_transform)
+
+    def detector_config(self) -> DetectorConfig:
+        """The core pipeline's settings."""
+        return DetectorConfig(
+            crop_size_px=self.crop_size_px,
+            crop_offset_xy=self.crop_offset_xy,
+            roi_xywh=self.roi_xywh,
+            depth_radius_px=self.depth_radius_px,
+            postprocess=PostprocessConfig(
+                quality_threshold=self.quality_threshold,
+                max_grasps=self.max_grasps,
+                min_peak_distance_px=self.min_peak_distance_px,
+            ),
+        )
+
+
+def default_values() -> dict[str, ParameterValue]:
+    """Every parameter's default, by name."""
+    return {spec.name: spec.default for spec in PARAMETER_SPECS}
+
+
+def descriptor_for(spec: ParameterSpec) -> ParameterDescriptor:
+    """The ``ParameterDescriptor`` that declares ``spec``."""
+    descriptor = ParameterDescriptor(
+        name=spec.name,
+        description=spec.description,
+        additional_constraints=spec.constraints,
+        read_only=spec.read_only,
+        dynamic_typing=spec.dynamic_typing,
+    )
+    if spec.integer_range is not None:
+        low, high, step = spec.integer_range
+        descriptor.integer_range = [IntegerRange(from_value=low, to_value=high, step=step)]
+    if spec.float_range is not None:
+        low_f, high_f = spec.float_range
+        descriptor.floating_point_range = [FloatingPointRange(from_value=low_f, to_value=high_f, step=0.0)]
+    return descriptor
+
+
+def declare_detector_parameters(node: Node) -> None:
+    """Declare every parameter on ``node``; an override rclpy refuses becomes a :class:`ParameterError`."""
+    for spec in PARAMETER_SPECS:
+        try:
+            node.declare_parameter(spec.name, spec.default, descriptor_for(spec))
+        except ParameterException as err:
+            raise ParameterError(f"parameter {spec.name!r}: {err}") from err
+
+
+def parameter_values(node: Node) -> dict[str, Any]:
+    """The current value of every detector parameter of ``node``, by name."""
+    return {spec.name: node.get_parameter(spec.name).value for spec in PARAMETER_SPECS}
+
+
+def _number(values: Mapping[str, Any], name: str) -> float:
+    value = values[name]
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ParameterError(f"parameter {name!r} must be a finite number, got {value!r}")
+    spec = _SPECS_BY_NAME[name]
+    if spec.float_range is not None and not spec.float_range[0] <= value <= spec.float_range[1]:
+        low, high = spec.float_range
+        raise ParameterError(f"parameter {name!r} must lie in [{low}, {high}], got {value}")
+    return float(value)
+
+
+def _integer(values: Mapping[str, Any], name: str) -> int:
+    value = values[name]
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ParameterError(f"parameter {name!r} must be an integer, got {value!r}")
+    spec = _SPECS_BY_NAME[name]
+    if spec.integer_range is not None:
+        low, high, step = spec.integer_range
+        if not (low <= value <= high and (value - low) % step == 0):
+            raise ParameterError(f"parameter {name!r} must lie in [{low}, {high}] in steps of {step}, got {value}")
+    return value
+
+
+def _integers(values: Mapping[str, Any], name: str, length: int) -> tuple[int, ...]:
+    value = values[name]
+    items = list(value) if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str) else None
+    if items is None or len(items) != length or any(isinstance(v, bool) or not isinstance(v, int) for v in items):
+        raise ParameterError(f"parameter {name!r} must be {length} integers, got {value!r}")
+    return tuple(int(v) for v in items)
+
+
+def _pose(values: Mapping[str, Any], name: str) -> tuple[float, ...]:
+    value = values[name]
+    items = list(value) if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str) else None
+    if (
+        items is None
+        or len(items) != _POSE_LENGTH
+        or any(isinstance(v, bool) or not isinstance(v, int | float) for v in items)
+    ):
+        raise ParameterError(f"parameter {name!r} must be [x, y, z, qx, qy, qz, qw] (7 numbers), got {value!r}")
+    pose = tuple(float(v) for v in items)
+    try:
+        matrix_from_xyz_quat(pose)
+    except InputError as err:
+        raise ParameterError(f"parameter {name!r}: {err}") from err
+    return pose
+
+
+def _choice(values: Mapping[str, Any], name: str, allowed: Sequence[str]) -> str:
+    value = values[name]
+    if not isinstance(value, str) or value not in allowed:
+        raise ParameterError(f"parameter {name!r} must be one of {list(allowed)}, got {value!r}")
+    return value
+
+
+def _string(values: Mapping[str, Any], name: str) -> str:
+    value = values[name]
+    if not isinstance(value, str):
+        raise ParameterError(f"parameter {name!r} must be a string, got {value!r}")
+    return value
+
+
+def _flag(values: Mapping[str, Any], name: str) -> bool:
+    value = values[name]
+    if not isinstance(value, bool):
+        raise ParameterError(f"parameter {name!r} must be true or false, got {value!r}")
+    return value
+
+
+def _roi(values: Mapping[str, Any]) -> tuple[int, int, int, int] | None:
+    x, y, width, height = _integers(values, "roi", 4)
+    if min(x, y, width, height) < 0:
+        raise ParameterError(f"parameter 'roi' must be non-negative [x, y, width, height], got {[x, y, width, height]}")
+    return None if width == 0 or height == 0 else (x, y, width, height)
+
+
+def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
+    """The checked config of a complete set of parameter values; :class:`ParameterError` names the culprit.
+
+    Pure: used at start-up and, through :func:`validate_parameter_changes`, for every change.
+    """
+    missing = sorted(set(_SPECS_BY_NAME) - set(values))
+    if missing:
+        raise ParameterError(f"missing parameters: {missing}")
+    device = _string(values, "device")
+    if not _DEVICE_PATTERN.fullmatch(device):
+        raise ParameterError(f"parameter 'device' must be cpu, cuda or cuda:N, got {device!r}")
+    base_frame = _string(values, "base_frame")
+    if not base_frame:
+        raise ParameterError("parameter 'base_frame' must not be empty")
+    offset_x, offset_y = _integers(values, "crop_offset", 2)
+    config = DetectorNodeConfig(
+        weights=_string(values, "weights"),
+        modality=_choice(values, "modality", ("", *MODALITIES)),
+        device=device,
+        input_size=_integer(values, "input_size"),
+        crop_size_px=_integer(values, "crop_size"),
+        crop_offset_xy=(offset_x, offset_y),
+        roi_xywh=_roi(values),
+        depth_radius_px=_integer(values, "depth_radius"),
+        quality_threshold=_number(values, "quality_threshold"),
+        max_grasps=_integer(values, "max_grasps"),
+        min_peak_distance_px=_integer(values, "min_peak_distance"),
+        sync_slop_s=_number(values, "sync_slop"),
+        qos_depth=_integer(values, "qos_depth"),
+        qos_reliability=_choice(values, "qos_reliability", QOS_RELIABILITIES),
+        publish_debug_image=_flag(values, "publish_debug_image"),
+        eye_in_hand=_flag(values, "eye_in_hand"),
+        hand_camera_transform=_pose(values, "hand_camera_transform"),
+        base_camera_transform=_pose(values, "base_camera_transform"),
+        base_frame=base_frame,
+        hand_pose_tolerance_s=_number(values, "hand_pose_tolerance"),
+        diagnostic_period_s=_number(values, "diagnostic_period"),
+        error_log_period_s=_number(values, "error_log_period"),
+    )
+    try:
+        config.detector_config()
+    except InputError as err:
+        raise ParameterError(f"detector settings refused: {err}") from err
+    return config
+
+
+def validate_parameter_changes(current: Mapping[str, Any], changes: Mapping[str, Any]) -> str:
+    """Why ``changes`` cannot be applied on top of ``current`` ("" when they can). Pure.
+
+    Unknown names are refused here too, so a typo never passes silently.
+    """
+    unknown = sorted(set(changes) - set(_SPECS_BY_NAME))
+    if unknown:
+        return f"unknown detector parameters: {unknown}"
+    try:
+        config_from_values({**current, **changes})
+    except ParameterError as err:
+        return str(err)
+    return ""
+
+
+def check_against_checkpoint(config: DetectorNodeConfig, model_config: ModelConfig) -> None:
+    """Refuse a ``modality`` or ``input_size`` that differs from the checkpoint's (empty / 0: take it)."""
+    if config.modality and config.modality != model_config.modality:
+        raise ParameterError(
+            f"parameter 'modality' is {config.modality!r} but checkpoint {config.weights_path} was trained "
+            f"for {model_config.modality!r}; leave it empty to take the checkpoint's"
+        )
+    if config.input_size and config.input_size != model_config.input_size:
+        raise ParameterError(
+            f"parameter 'input_size' is {config.input_size} but checkpoint {config.weights_path} takes "
+            f"{model_config.input_size} px; set 0 to take the checkpoint's"
+        )

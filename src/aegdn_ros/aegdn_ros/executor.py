@@ -1,0 +1,615 @@
+"""The grasp executor node: the detector's best acceptable grasp in, a pick on the arm out.
+
+A pick: move the hand to the observation pose; wait for grasps detected in an image taken after the
+arm got there (the ``GraspArray`` stamp is compared with the ``MoveHand`` response's stamp, both on the
+robot's clock); take the highest-quality grasp that passes the checks of
+:mod:`aegdn_ros.pick_planning` (workspace, maximum opening, approach, reach), logging every rejection
+with its reason; open, move to the pre-grasp, descend in a straight line, close, lift, ask for the
+outcome (optional), release, and go back to the observation pose. Multi-object mode repeats picks,
+highest quality first, until no grasp is detected (the table is clear), ``max_picks`` is reached or
+``max_consecutive_failures`` picks in a row failed.
+
+The node knows nothing of the simulator: it talks to the arm only through ``aegdn_interfaces``
+services (``MoveHand``, ``SetGripper`` and, optionally, ``GetGraspOutcome``), so a real arm's driver
+can serve them. Picks run in the service callback that asked for them (reentrant group, one pick at a
+time; a second request meanwhile is refused as busy); the clients answer on other executor threads.
+Interfaces: ``src/aegdn_ros/README_executor.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from numpy.typing import NDArray
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.client import Client
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from aegdn_core.camera import matrix_from_xyz_quat
+from aegdn_core.errors import InputError
+from aegdn_interfaces.msg import Grasp as GraspMsg
+from aegdn_interfaces.msg import GraspArray, GraspOutcome, PickAttempt
+from aegdn_interfaces.srv import ExecuteGrasp, GetGraspOutcome, MoveHand, PickObjects, SetGripper
+from aegdn_ros.conversions import matrix_to_pose, pose_to_matrix, time_to_ns
+from aegdn_ros.errors import ConversionError
+from aegdn_ros.pick_planning import GraspTarget, PickConfig, PickPlan, check_grasp, plan_pick, select_grasp
+
+__all__ = [
+    "EXECUTE_SERVICE",
+    "EXECUTOR_PARAMETERS",
+    "MODES",
+    "PICK_SERVICE",
+    "ExecutorConfig",
+    "ExecutorParameter",
+    "GraspExecutorNode",
+    "executor_config_from_values",
+    "main",
+]
+
+NODE_NAME = "executor"
+PICK_SERVICE = "~/pick"
+EXECUTE_SERVICE = "~/execute"
+TRIGGER_SERVICE = "~/trigger"
+RESULT_TOPIC = "~/result"
+ATTEMPTS_TOPIC = "~/attempts"
+MODES = ("single", "multi")
+SIM_OBSERVATION_POSE = (0.435, 0.0, 0.54, 1.0, 0.0, 0.0, 0.0)
+"""The simulator's observation pose (hand 0.54 m over the table, camera 0.5 m above it, looking down)."""
+EXECUTOR_THREADS = 6
+WAIT_SLICE_S = 0.1
+"""Blocking waits look this often whether the node is shutting down."""
+_NS_PER_S = 1_000_000_000
+_POSE_LENGTH = 7
+_QUEUE_DEPTH = 10
+_MAX_REASONS_IN_MESSAGE = 3
+
+
+@dataclass(frozen=True)
+class ExecutorParameter:
+    """One parameter of the executor: name, default, description, and whether it may change at run time."""
+
+    name: str
+    default: bool | int | float | str | list[float]
+    description: str
+    read_only: bool = False
+
+
+_DEFAULT_PICK = PickConfig()
+EXECUTOR_PARAMETERS: tuple[ExecutorParameter, ...] = (
+    ExecutorParameter("mode", "single", "single: one pick per request; multi: pick until the table is clear."),
+    ExecutorParameter("max_picks", 10, "Most picks of one multi-object request (a request may ask for fewer)."),
+    ExecutorParameter("max_consecutive_failures", 3, "Multi-object mode stops after this many failed picks in a row."),
+    ExecutorParameter("min_quality", _DEFAULT_PICK.min_quality, "Grasps of lower quality are rejected."),
+    ExecutorParameter("workspace_min", list(_DEFAULT_PICK.workspace_min_m), "[x, y, z] m, base frame: lowest "
+                      "corner of the box the grasp point must lie in."),
+    ExecutorParameter("workspace_max", list(_DEFAULT_PICK.workspace_max_m), "[x, y, z] m: highest corner."),
+    ExecutorParameter("max_opening_m", _DEFAULT_PICK.max_opening_m, "The gripper's maximum opening; wider grasps "
+                      "are rejected."),
+    ExecutorParameter("opening_margin_m", _DEFAULT_PICK.opening_margin_m, "Opened this much wider than the grasp "
+                      "before the descent (capped at max_opening_m)."),
+    ExecutorParameter("max_approach_tilt_deg", math.degrees(_DEFAULT_PICK.max_approach_tilt_rad), "Largest angle "
+                      "between the approach and straight down."),
+    ExecutorParameter("max_reach_m", _DEFAULT_PICK.max_reach_m, "Farthest hand position from the base origin."),
+    ExecutorParameter("tool_offset_m", _DEFAULT_PICK.tool_offset_m, "Hand flange to fingertip centre along the "
+                      "approach (Franka hand: 0.1034)."),
+    ExecutorParameter("grasp_depth_offset_m", _DEFAULT_PICK.grasp_depth_offset_m, "The fingertips close this far "
+                      "beyond the detected surface point, along the approach."),
+    ExecutorParameter("min_grasp_z_m", _DEFAULT_PICK.min_grasp_z_m, "The depth offset never takes the fingertip "
+                      "centre below this height (base z, m)."),
+    ExecutorParameter("pregrasp_distance_m", _DEFAULT_PICK.pregrasp_distance_m, "Pre-grasp distance back along "
+                      "the approach."),
+    ExecutorParameter("lift_distance_m", _DEFAULT_PICK.lift_distance_m, "Straight-up lift after closing."),
+    ExecutorParameter("observation_pose", list(SIM_OBSERVATION_POSE), "Hand pose [x, y, z, qx, qy, qz, qw] in the "
+                      "base frame from which the camera looks at the table (default: the simulator's)."),
+    ExecutorParameter("settle_time", 0.0, "Seconds (robot clock) after arriving at the observation pose before an "
+                      "image counts as fresh."),
+    ExecutorParameter("observation_timeout", 10.0, "Wall seconds to wait for grasps from a fresh image."),
+    ExecutorParameter("motion_timeout", 10.0, "timeout_s of each MoveHand request (robot clock)."),
+    ExecutorParameter("service_timeout", 60.0, "Wall seconds to wait for a robot service to appear and answer."),
+    ExecutorParameter("base_frame", "base_link", "The robot's base frame: of the grasps and the motion targets."),
+    ExecutorParameter("grasps_topic", "grasps", "GraspArray input (the detector's).", read_only=True),
+    ExecutorParameter("move_hand_service", "move_hand", "MoveHand service of the arm driver.", read_only=True),
+    ExecutorParameter("gripper_service", "set_gripper", "SetGripper service of the gripper driver.", read_only=True),
+    ExecutorParameter("outcome_service", "get_grasp_outcome", "GetGraspOutcome service; empty for a robot that "
+                      "cannot judge its grasps.", read_only=True),
+    ExecutorParameter("autostart", False, "Run one request in the configured mode as soon as the node is up.",
+                      read_only=True),
+)
+_PARAMETER_NAMES = frozenset(p.name for p in EXECUTOR_PARAMETERS)
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """The executor's settings, checked; built by :func:`executor_config_from_values`."""
+
+    pick: PickConfig
+    mode: str
+    max_picks: int
+    max_consecutive_failures: int
+    observation_pose: tuple[float, ...]
+    settle_time_s: float
+    observation_timeout_s: float
+    motion_timeout_s: float
+    service_timeout_s: float
+    base_frame: str
+    grasps_topic: str
+    move_hand_service: str
+    gripper_service: str
+    outcome_service: str
+    autostart: bool
+
+    @property
+    def T_base_observation(self) -> NDArray[np.float64]:  # noqa: N802 - named by its frames
+        """``[4, 4]`` hand pose of the observation."""
+        return matrix_from_xyz_quat(self.observation_pose)
+
+
+def _number(values: Mapping[str, Any], name: str, low: float = -math.inf, high: float = math.inf) -> float:
+    value = values[name]
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise InputError(f"parameter {name!r} must be a finite number, got {value!r}")
+    if not low <= value <= high:
+        raise InputError(f"parameter {name!r} must lie in [{low}, {high}], got {value}")
+    return float(value)
+
+
+def _integer(values: Mapping[str, Any], name: str, low: int) -> int:
+    value = values[name]
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise InputError(f"parameter {name!r} must be an integer >= {low}, got {value!r}")
+    return value
+
+
+def _numbers(values: Mapping[str, Any], name: str, length: int) -> tuple[float, ...]:
+    value = values[name]
+    items = list(value) if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str) else None
+    if (
+        items is None
+        or len(items) != length
+        or any(isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) for v in items)
+    ):
+        raise InputError(f"parameter {name!r} must be {length} finite numbers, got {value!r}")
+    return tuple(float(v) for v in items)
+
+
+def _string(values: Mapping[str, Any], name: str, allow_empty: bool = False) -> str:
+    value = values[name]
+    if not isinstance(value, str) or not (value or allow_empty):
+        raise InputError(f"parameter {name!r} must be a non-empty string, got {value!r}")
+    return value
+
+
+def _flag(values: Mapping[str, Any], name: str) -> bool:
+    value = values[name]
+    if not isinstance(value, bool):
+        raise InputError(f"parameter {name!r} must be true or false, got {value!r}")
+    return value
+
+
+def executor_config_from_values(values: Mapping[str, Any]) -> ExecutorConfig:
+    """Check a complete set of parameter values; an :class:`InputError` names the parameter at fault. Pure."""
+    missing = sorted(_PARAMETER_NAMES - set(values))
+    if missing:
+        raise InputError(f"missing executor parameters: {missing}")
+    mode = _string(values, "mode")
+    if mode not in MODES:
+        raise InputError(f"parameter 'mode' must be one of {list(MODES)}, got {mode!r}")
+    observation_pose = _numbers(values, "observation_pose", _POSE_LENGTH)
+    try:
+        matrix_from_xyz_quat(observation_pose)
+    except InputError as err:
+        raise InputError(f"parameter 'observation_pose': {err}") from err
+    low = _numbers(values, "workspace_min", 3)
+    high = _numbers(values, "workspace_max", 3)
+    pick = PickConfig(
+        workspace_min_m=(low[0], low[1], low[2]),
+        workspace_max_m=(high[0], high[1], high[2]),
+        max_opening_m=_number(values, "max_opening_m", 0.0),
+        opening_margin_m=_number(values, "opening_margin_m", 0.0),
+        min_quality=_number(values, "min_quality"),
+        max_approach_tilt_rad=math.radians(_number(values, "max_approach_tilt_deg", 0.0, 90.0)),
+        max_reach_m=_number(values, "max_reach_m", 0.0),
+        tool_offset_m=_number(values, "tool_offset_m", 0.0),
+        grasp_depth_offset_m=_number(values, "grasp_depth_offset_m", 0.0),
+        min_grasp_z_m=_number(values, "min_grasp_z_m"),
+        pregrasp_distance_m=_number(values, "pregrasp_distance_m", 0.0),
+        lift_distance_m=_number(values, "lift_distance_m", 0.0),
+    )
+    return ExecutorConfig(
+        pick=pick,
+        mode=mode,
+        max_picks=_integer(values, "max_picks", 1),
+        max_consecutive_failures=_integer(values, "max_consecutive_failures", 1),
+        observation_pose=observation_pose,
+        settle_time_s=_number(values, "settle_time", 0.0),
+        observation_timeout_s=_number(values, "observation_timeout", 0.0),
+        motion_timeout_s=_number(values, "motion_timeout", 0.0),
+        service_timeout_s=_number(values, "service_timeout", 0.0),
+        base_frame=_string(values, "base_frame"),
+        grasps_topic=_string(values, "grasps_topic"),
+        move_hand_service=_string(values, "move_hand_service"),
+        gripper_service=_string(values, "gripper_service"),
+        outcome_service=_string(values, "outcome_service", allow_empty=True),
+        autostart=_flag(values, "autostart"),
+    )
+
+
+class _StageError(Exception):
+    """Internal: a robot service could not be used; the pick ends at ``stage``."""
+
+    def __init__(self, stage: str, message: str) -> None:
+        super().__init__(message)
+        self.stage = stage
+
+
+def _target_of(grasp: GraspMsg) -> GraspTarget:
+    try:
+        T = pose_to_matrix(grasp.pose)
+    except ConversionError:
+        T = np.full((4, 4), np.nan)  # refused by the checks as "not a finite rigid transform"
+    return GraspTarget(T, float(grasp.opening_width_m), float(grasp.quality))
+
+
+class GraspExecutorNode(Node):
+    """Runs picks with the detector's grasps through robot-agnostic motion and gripper services."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        for parameter in EXECUTOR_PARAMETERS:
+            self.declare_parameter(
+                parameter.name,
+                parameter.default,
+                ParameterDescriptor(
+                    name=parameter.name,
+                    description=parameter.description,
+                    read_only=parameter.read_only,
+                    dynamic_typing=isinstance(parameter.default, list),
+                ),
+            )
+        self._config = executor_config_from_values(self._values())
+        self._busy = threading.Lock()
+        self._grasps_ready = threading.Condition()
+        self._latest: GraspArray | None = None
+        config = self._config
+        clients_group = ReentrantCallbackGroup()
+        self._move_client = self.create_client(MoveHand, config.move_hand_service, callback_group=clients_group)
+        self._gripper_client = self.create_client(SetGripper, config.gripper_service, callback_group=clients_group)
+        self._outcome_client = (
+            self.create_client(GetGraspOutcome, config.outcome_service, callback_group=clients_group)
+            if config.outcome_service
+            else None
+        )
+        inputs = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(GraspArray, config.grasps_topic, self._on_grasps, _QUEUE_DEPTH, callback_group=inputs)
+        self._result_pub = self.create_publisher(GraspOutcome, RESULT_TOPIC, _QUEUE_DEPTH)
+        self._attempts_pub = self.create_publisher(PickAttempt, ATTEMPTS_TOPIC, _QUEUE_DEPTH)
+        commands = ReentrantCallbackGroup()
+        self.create_service(PickObjects, PICK_SERVICE, self._on_pick, callback_group=commands)
+        self.create_service(ExecuteGrasp, EXECUTE_SERVICE, self._on_execute, callback_group=commands)
+        self.create_service(Trigger, TRIGGER_SERVICE, self._on_trigger, callback_group=commands)
+        self._autostart_timer = (
+            self.create_timer(0.5, self._on_autostart, callback_group=commands) if config.autostart else None
+        )
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+        self.get_logger().info(
+            f"executor ready ({config.mode} mode): grasps from {self.resolve_topic_name(config.grasps_topic)}, arm "
+            f"through {config.move_hand_service} and {config.gripper_service}, outcome "
+            f"{config.outcome_service or '(none)'}; services {self.resolve_service_name(PICK_SERVICE)}, "
+            f"{self.resolve_service_name(EXECUTE_SERVICE)}, {self.resolve_service_name(TRIGGER_SERVICE)}"
+        )
+
+    # --- parameters -------------------------------------------------------------------------------
+
+    def _values(self) -> dict[str, Any]:
+        return {p.name: self.get_parameter(p.name).value for p in EXECUTOR_PARAMETERS}
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        changes = {p.name: p.value for p in parameters if p.name in _PARAMETER_NAMES}
+        try:
+            executor_config_from_values({**self._values(), **changes})
+        except InputError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+
+    def _on_parameters_set(self, parameters: list[Parameter]) -> None:
+        if any(p.name in _PARAMETER_NAMES for p in parameters):
+            self._config = executor_config_from_values(self._values())
+
+    # --- input ------------------------------------------------------------------------------------
+
+    def _on_grasps(self, msg: GraspArray) -> None:
+        with self._grasps_ready:
+            self._latest = msg
+            self._grasps_ready.notify_all()
+
+    def _newest_stamp_ns(self) -> int:
+        with self._grasps_ready:
+            return -1 if self._latest is None else time_to_ns(self._latest.header.stamp)
+
+    def _wait_for_grasps(self, after_ns: int, timeout_s: float) -> GraspArray | None:
+        def fresh() -> bool:
+            return self._latest is not None and time_to_ns(self._latest.header.stamp) >= after_ns
+
+        deadline = time.monotonic() + timeout_s
+        with self._grasps_ready:
+            while not fresh():
+                remaining_s = deadline - time.monotonic()
+                if remaining_s <= 0.0 or not self.context.ok():
+                    return None
+                self._grasps_ready.wait(min(WAIT_SLICE_S, remaining_s))
+            return self._latest
+
+    # --- commands (reentrant group, one at a time) ------------------------------------------------
+
+    def _on_pick(self, request: PickObjects.Request, response: PickObjects.Response) -> PickObjects.Response:
+        if not self._busy.acquire(blocking=False):
+            response.message = "busy: a pick is running"
+            return response
+        try:
+            response.success, response.message, response.attempts = self._run_request(int(request.max_picks))
+        finally:
+            self._busy.release()
+        return response
+
+    def _on_trigger(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if not self._busy.acquire(blocking=False):
+            response.message = "busy: a pick is running"
+            return response
+        try:
+            response.success, response.message, _ = self._run_request(0)
+        finally:
+            self._busy.release()
+        return response
+
+    def _on_autostart(self) -> None:
+        if self._autostart_timer is not None:
+            self._autostart_timer.cancel()
+        if self._busy.acquire(blocking=False):
+            try:
+                self._run_request(0)
+            finally:
+                self._busy.release()
+
+    def _on_execute(self, request: ExecuteGrasp.Request, response: ExecuteGrasp.Response) -> ExecuteGrasp.Response:
+        if not self._busy.acquire(blocking=False):
+            response.message = "busy: a pick is running"
+            return response
+        try:
+            attempt = PickAttempt(header=request.header, grasp=request.grasp, candidates=1, stage="check")
+            self._attempt(attempt, self._execute_given)
+            response.success = attempt.stage == "done" and (not attempt.outcome_available or attempt.outcome.success)
+            response.message, response.attempt = attempt.message, attempt
+        finally:
+            self._busy.release()
+        return response
+
+    def _run_request(self, max_picks: int) -> tuple[bool, str, list[PickAttempt]]:
+        config = self._config
+        limit = 1 if config.mode == "single" else (max_picks if max_picks > 0 else config.max_picks)
+        attempts: list[PickAttempt] = []
+        failures_in_a_row = 0
+        reason = f"{limit} pick(s) done"
+        while len(attempts) < limit and rclpy.ok(context=self.context):
+            attempt = self._pick_once(config)
+            attempts.append(attempt)
+            if not attempt.executed:
+                clear = attempt.stage == "detect" and attempt.candidates == 0
+                reason = "table clear: no grasp detected" if clear else f"stopped: {attempt.message}"
+                break
+            failed = attempt.stage != "done" or (attempt.outcome_available and not attempt.outcome.success)
+            failures_in_a_row = failures_in_a_row + 1 if failed else 0
+            if failures_in_a_row >= config.max_consecutive_failures and len(attempts) < limit:
+                reason = f"stopped after {failures_in_a_row} failed picks in a row"
+                break
+        executed = [a for a in attempts if a.executed]
+        held = [a for a in executed if a.outcome_available and a.outcome.success]
+        if config.outcome_service:
+            success = bool(held)
+            summary = f"{len(held)} of {len(executed)} pick(s) held; {reason}"
+        else:
+            success = bool(executed) and all(a.stage == "done" for a in executed)
+            summary = f"{len(executed)} pick(s) ran; {reason}"
+        return success, summary, attempts
+
+    # --- one pick ---------------------------------------------------------------------------------
+
+    def _pick_once(self, config: ExecutorConfig) -> PickAttempt:
+        return self._attempt(PickAttempt(stage="observe"), self._choose_and_execute, config)
+
+    def _attempt(
+        self,
+        attempt: PickAttempt,
+        work: Callable[[PickAttempt, ExecutorConfig], None],
+        config: ExecutorConfig | None = None,
+    ) -> PickAttempt:
+        """Run ``work`` on ``attempt``; a failed robot call or a bug ends it with the reason, never the node."""
+        started = time.monotonic()
+        try:
+            work(attempt, config if config is not None else self._config)
+        except _StageError as err:
+            attempt.message = str(err)
+            self.get_logger().error(f"pick stopped at {err.stage}: {err}")
+        except Exception as err:  # last resort: one broken pick must not end the node
+            attempt.message = f"internal error at {attempt.stage}: {type(err).__name__}: {err}"
+            self.get_logger().error(attempt.message)
+        self._finish(attempt, started)
+        return attempt
+
+    def _execute_given(self, attempt: PickAttempt, config: ExecutorConfig) -> None:
+        frame_id = attempt.header.frame_id
+        target = _target_of(attempt.grasp)
+        check = check_grasp(target, config.pick)
+        if frame_id and frame_id != config.base_frame:
+            attempt.message = f"grasp rejected: it is in frame {frame_id!r}, not {config.base_frame!r}"
+        elif not check.accepted:
+            attempt.message = f"grasp rejected: {check.reason}"
+        else:
+            self._execute_plan(plan_pick(target, config.pick, config.T_base_observation), attempt, config)
+
+    def _choose_and_execute(self, attempt: PickAttempt, config: ExecutorConfig) -> None:
+        seen_before_ns = self._newest_stamp_ns()
+        arrival = self._move(config.T_base_observation, False, "observe", config)
+        if not arrival.reached:
+            attempt.message = f"observation pose not reached: {arrival.message}"
+            return
+        arrived_ns = time_to_ns(arrival.stamp)
+        # Without a robot clock, the first image newer than any seen before the move is fresh.
+        after_ns = arrived_ns + round(config.settle_time_s * _NS_PER_S) if arrived_ns > 0 else seen_before_ns + 1
+        attempt.stage = "detect"
+        grasps = self._wait_for_grasps(after_ns, config.observation_timeout_s)
+        if grasps is None:
+            waited_s = config.observation_timeout_s
+            attempt.message = f"no grasps from an image newer than the observation within {waited_s} s"
+            return
+        attempt.header, attempt.candidates = grasps.header, len(grasps.grasps)
+        if not grasps.grasps:
+            attempt.message = "no grasp detected"
+            return
+        attempt.stage = "check"
+        frame_id = grasps.header.frame_id
+        if frame_id and frame_id != config.base_frame:
+            attempt.message = f"every grasp rejected: they are in frame {frame_id!r}, not {config.base_frame!r}"
+            self.get_logger().warning(attempt.message)
+            return
+        targets = [_target_of(grasp) for grasp in grasps.grasps]
+        index, checks = select_grasp(targets, config.pick)
+        reasons = [f"#{rank}: {check.reason}" for rank, check in enumerate(checks) if not check.accepted]
+        for reason in reasons:
+            self.get_logger().warning(f"grasp rejected, not executed: {reason}")
+        if index is None:
+            attempt.message = f"every grasp rejected ({len(reasons)}): " + "; ".join(reasons[:_MAX_REASONS_IN_MESSAGE])
+            return
+        attempt.grasp = grasps.grasps[index]
+        self._execute_plan(plan_pick(targets[index], config.pick, config.T_base_observation), attempt, config)
+
+    def _execute_plan(self, plan: PickPlan, attempt: PickAttempt, config: ExecutorConfig) -> None:
+        x, y, z = plan.T_base_grasp[:3, 3]
+        closing = plan.T_base_grasp[:3, 1]
+        self.get_logger().info(
+            f"picking with grasp of quality {attempt.grasp.quality:.3f}: fingertips to ({x:.3f}, {y:.3f}, {z:.3f}) m, "
+            f"closing along {math.degrees(math.atan2(closing[1], closing[0])):.0f} deg, opening "
+            f"{plan.gripper_opening_m:.3f} m"
+        )
+        attempt.stage = "open"
+        opened = self._gripper(False, plan.gripper_opening_m, "open", config)
+        if not opened.success:
+            attempt.message = f"gripper did not open to {plan.gripper_opening_m:.3f} m: {opened.message}"
+            return
+        attempt.stage = "pre-grasp"
+        approach = self._move(plan.pregrasp_hand, False, "pre-grasp", config)
+        if not approach.reached:
+            attempt.message = f"pre-grasp not reached: {approach.message}"
+            self._move(config.T_base_observation, False, "observe", config)
+            return
+        attempt.executed = True
+        attempt.stage = "descend"
+        descent = self._move(plan.grasp_hand, True, "descend", config)
+        if not descent.reached:
+            # Fingers landing on the object or the table stop the descent short; closing still tries.
+            self.get_logger().info(f"descent stopped short: {descent.message}")
+        attempt.stage = "close"
+        closed = self._gripper(True, 0.0, "close", config)
+        attempt.stage = "lift"
+        lift = self._move(plan.lift_hand, True, "lift", config)
+        if not lift.reached:
+            self.get_logger().info(f"lift stopped short: {lift.message}")
+        notes = [f"closed at {closed.width_m * 1000:.1f} mm"]
+        if self._outcome_client is not None:
+            attempt.stage = "outcome"
+            report = self._call(self._outcome_client, GetGraspOutcome.Request(), "outcome", config)
+            attempt.outcome_available, attempt.outcome = bool(report.available), report.outcome
+            notes.append(report.outcome.message)
+            if report.available:
+                self._result_pub.publish(report.outcome)
+        attempt.stage = "release"
+        self._gripper(False, config.pick.max_opening_m, "release", config)
+        attempt.stage = "observe"
+        back = self._move(config.T_base_observation, False, "observe", config)
+        if not back.reached:
+            notes.append(f"observation pose not reached afterwards: {back.message}")
+        attempt.stage = "done"
+        attempt.message = "; ".join(notes)
+
+    def _finish(self, attempt: PickAttempt, started: float) -> None:
+        attempt.duration_s = time.monotonic() - started
+        self._attempts_pub.publish(attempt)
+        verdict = (
+            ("held" if attempt.outcome.success else "not held") if attempt.outcome_available else attempt.stage
+        )
+        line = (
+            f"pick {'ran' if attempt.executed else 'not executed'} ({verdict}, {attempt.duration_s:.1f} s): "
+            f"{attempt.message}"
+        )
+        # rclpy refuses one call site logging at two severities, hence two calls.
+        if attempt.executed or attempt.stage == "detect":
+            self.get_logger().info(line)
+        else:
+            self.get_logger().warning(line)
+
+    # --- robot services ---------------------------------------------------------------------------
+
+    def _move(self, T_base_hand: NDArray[np.float64], straight: bool, stage: str, config: ExecutorConfig) -> Any:
+        request = MoveHand.Request(straight_line=straight, timeout_s=config.motion_timeout_s)
+        request.target = PoseStamped(header=Header(frame_id=config.base_frame), pose=matrix_to_pose(T_base_hand))
+        return self._call(self._move_client, request, stage, config)
+
+    def _gripper(self, close: bool, opening_m: float, stage: str, config: ExecutorConfig) -> Any:
+        return self._call(self._gripper_client, SetGripper.Request(close=close, opening_m=opening_m), stage, config)
+
+    def _call(self, client: Client, request: Any, stage: str, config: ExecutorConfig) -> Any:
+        timeout_s = config.service_timeout_s
+        if not client.wait_for_service(timeout_sec=timeout_s):
+            raise _StageError(stage, f"service {client.srv_name} is not available (waited {timeout_s:.0f} s)")
+        done = threading.Event()
+        future = client.call_async(request)
+        future.add_done_callback(lambda _: done.set())
+        deadline = time.monotonic() + timeout_s
+        # Waits in slices, so a shutdown (Ctrl-C) ends a pick at once instead of after the timeout.
+        while not done.wait(WAIT_SLICE_S):
+            if not self.context.ok() or time.monotonic() > deadline:
+                client.remove_pending_request(future)
+                reason = "the node is shutting down" if not self.context.ok() else f"no answer within {timeout_s:.0f} s"
+                raise _StageError(stage, f"service {client.srv_name}: {reason}")
+        response = future.result()
+        if response is None:
+            raise _StageError(stage, f"service {client.srv_name} failed: {future.exception()}")
+        return response
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the executor until Ctrl-C; exit status 1 with one FATAL line when its parameters are unusable."""
+    rclpy.init(args=args)
+    executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+    node: GraspExecutorNode | None = None
+    status = 0
+    try:
+        node = GraspExecutorNode()
+        executor.add_node(node)
+        executor.spin()
+    except InputError as err:
+        get_logger(NODE_NAME).fatal(f"cannot start: {err}")
+        status = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status
+

@@ -1,0 +1,276 @@
+"""Pure pick planning for a top-down parallel-jaw grasp: checks, the grasp → hand mapping, waypoints.
+
+No ROS and no simulator here: arrays in, arrays out, so the executor node's decisions are tested
+without a ROS graph and a real arm's driver sees the same plan as the simulator.
+
+Frames (all ``[4, 4]`` in the robot's base frame, z up):
+- grasp pose ``T_base_grasp``: z = approach direction (into the object), y = the line along which the
+  fingers close, origin midway between the fingertips at the detected surface;
+- hand pose ``T_base_hand``: the tool flange, same axes as the grasp, ``tool_offset_m`` behind the
+  fingertip centre along the approach. Franka's hand has 0.1034 m from flange to fingertip centre.
+
+Waypoints of one pick: **pre-grasp** ``pregrasp_distance_m`` back along −approach from the closing
+pose, **grasp** (the closing pose: the detected point pushed ``grasp_depth_offset_m`` further along
+the approach, but never below ``min_grasp_z_m``), **lift** ``lift_distance_m`` straight up (base +z).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from aegdn_core.errors import InputError
+
+__all__ = [
+    "DOWN",
+    "FRANKA_TOOL_OFFSET_M",
+    "GraspCheck",
+    "GraspTarget",
+    "PickConfig",
+    "PickPlan",
+    "approach_tilt_rad",
+    "check_grasp",
+    "closing_pose",
+    "hand_pose_from_grasp",
+    "plan_pick",
+    "rotation_between_rad",
+    "select_grasp",
+    "validate_pick_config",
+    "yaw_flipped",
+]
+
+FRANKA_TOOL_OFFSET_M = 0.1034
+"""Franka hand: flange to the centre between the fingertips, along the approach axis."""
+DOWN: NDArray[np.float64] = np.array([0.0, 0.0, -1.0])
+"""Straight down in the base frame: the approach of a top-down grasp."""
+DOWN.setflags(write=False)
+
+_ROTATION_ATOL = 1e-4
+
+
+@dataclass(frozen=True)
+class PickConfig:
+    """Limits and distances of a pick; lengths in metres, angles in radians, all in the base frame."""
+
+    workspace_min_m: tuple[float, float, float] = (0.25, -0.35, -0.03)
+    workspace_max_m: tuple[float, float, float] = (0.75, 0.35, 0.30)
+    """Box the detected grasp point must lie in."""
+    max_opening_m: float = 0.08
+    """Largest opening the gripper has (Franka hand: 0.08 m); wider grasps are refused."""
+    opening_margin_m: float = 0.01
+    """Extra opening before the descent, so the fingers clear the object (capped at ``max_opening_m``)."""
+    min_quality: float = 0.0
+    """Grasps of lower network quality are refused."""
+    max_approach_tilt_rad: float = math.radians(20.0)
+    """Largest angle between the approach and straight down."""
+    max_reach_m: float = 0.855
+    """Farthest hand position from the base origin at any waypoint (Franka Panda: 855 mm)."""
+    tool_offset_m: float = FRANKA_TOOL_OFFSET_M
+    grasp_depth_offset_m: float = 0.015
+    """How far beyond the detected surface point, along the approach, the fingertips close."""
+    min_grasp_z_m: float = 0.012
+    """Lowest closing point (fingertip centre): a grasp is never closed lower, where the fingers hit the table."""
+    pregrasp_distance_m: float = 0.10
+    lift_distance_m: float = 0.15
+
+    def __post_init__(self) -> None:
+        problems = validate_pick_config(self)
+        if problems:
+            raise InputError("invalid PickConfig: " + "; ".join(problems))
+
+
+def validate_pick_config(config: PickConfig) -> list[str]:
+    """Every problem with ``config``, as sentences; empty when it can be used."""
+    problems: list[str] = []
+    low, high = np.asarray(config.workspace_min_m, float), np.asarray(config.workspace_max_m, float)
+    if low.shape != (3,) or high.shape != (3,):
+        problems.append("workspace_min_m and workspace_max_m need three values (x, y, z)")
+    elif not (np.isfinite(low).all() and np.isfinite(high).all() and np.all(low < high)):
+        problems.append("workspace_min_m must be finite and below workspace_max_m on every axis")
+    positive = {
+        "max_opening_m": config.max_opening_m,
+        "max_reach_m": config.max_reach_m,
+    }
+    problems.extend(f"{name} must be positive" for name, value in positive.items() if not value > 0.0)
+    non_negative = {
+        "opening_margin_m": config.opening_margin_m,
+        "tool_offset_m": config.tool_offset_m,
+        "grasp_depth_offset_m": config.grasp_depth_offset_m,
+        "pregrasp_distance_m": config.pregrasp_distance_m,
+        "lift_distance_m": config.lift_distance_m,
+    }
+    problems.extend(f"{name} must be >= 0" for name, value in non_negative.items() if not value >= 0.0)
+    if not 0.0 <= config.max_approach_tilt_rad <= math.pi / 2:
+        problems.append("max_approach_tilt_rad must lie in [0, pi/2]")
+    if not (math.isfinite(config.min_quality) and math.isfinite(config.min_grasp_z_m)):
+        problems.append("min_quality and min_grasp_z_m must be finite")
+    return problems
+
+
+@dataclass(frozen=True, eq=False)
+class GraspTarget:
+    """One detected grasp: ``T_base_grasp`` ``[4, 4]`` (copied, read-only), opening, network quality."""
+
+    T_base_grasp: NDArray[np.float64]
+    opening_m: float
+    quality: float
+
+    def __post_init__(self) -> None:
+        matrix = np.array(self.T_base_grasp, dtype=np.float64)
+        if matrix.shape != (4, 4):
+            raise InputError(f"T_base_grasp must be 4x4, got shape {matrix.shape}")
+        matrix.setflags(write=False)
+        object.__setattr__(self, "T_base_grasp", matrix)
+
+
+@dataclass(frozen=True)
+class GraspCheck:
+    """Whether a grasp may be executed; ``reason`` says why not (empty when accepted)."""
+
+    accepted: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class PickPlan:
+    """The hand poses ``[4, 4]`` of one pick and the opening to set before the descent."""
+
+    T_base_grasp: NDArray[np.float64]
+    """Closing pose (fingertip centre), after the depth offset and the choice of yaw."""
+    pregrasp_hand: NDArray[np.float64]
+    grasp_hand: NDArray[np.float64]
+    lift_hand: NDArray[np.float64]
+    gripper_opening_m: float
+
+
+def _is_rigid(T: NDArray[np.float64]) -> bool:
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return False
+    rotation = T[:3, :3]
+    return (
+        bool(np.allclose(rotation @ rotation.T, np.eye(3), atol=_ROTATION_ATOL))
+        and float(np.linalg.det(rotation)) > 0.0
+        and bool(np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]))
+    )
+
+
+def approach_tilt_rad(T_base_grasp: NDArray[np.floating]) -> float:
+    """Angle between the grasp's approach (its z axis) and straight down."""
+    approach = np.asarray(T_base_grasp, dtype=np.float64)[:3, 2]
+    cos_angle = float(np.dot(approach, DOWN) / np.linalg.norm(approach))
+    return math.acos(min(1.0, max(-1.0, cos_angle)))
+
+
+def rotation_between_rad(T_a: NDArray[np.floating], T_b: NDArray[np.floating]) -> float:
+    """Angle of the rotation that turns ``T_a``'s orientation into ``T_b``'s."""
+    relative = np.asarray(T_a, dtype=np.float64)[:3, :3].T @ np.asarray(T_b, dtype=np.float64)[:3, :3]
+    return math.acos(min(1.0, max(-1.0, (float(np.trace(relative)) - 1.0) / 2.0)))
+
+
+def yaw_flipped(T_base_grasp: NDArray[np.floating]) -> NDArray[np.float64]:
+    """The same parallel-jaw grasp turned half a turn about its approach (the fingers swap places)."""
+    return np.asarray(T_base_grasp, dtype=np.float64) @ np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+def hand_pose_from_grasp(T_base_grasp: NDArray[np.floating], tool_offset_m: float) -> NDArray[np.float64]:
+    """``T_base_hand`` that puts the fingertip centre on ``T_base_grasp``: ``tool_offset_m`` back along z."""
+    T_hand_grasp = np.eye(4)
+    T_hand_grasp[2, 3] = tool_offset_m
+    return np.asarray(T_base_grasp, dtype=np.float64) @ np.linalg.inv(T_hand_grasp)
+
+
+def closing_pose(T_base_grasp: NDArray[np.floating], config: PickConfig) -> NDArray[np.float64]:
+    """The detected grasp moved ``grasp_depth_offset_m`` along its approach, but never below ``min_grasp_z_m``.
+
+    A point that would end below the floor (the fingers would hit the table) is moved back along the
+    approach until it is at ``min_grasp_z_m``.
+    """
+    closing = np.array(T_base_grasp, dtype=np.float64)
+    approach = closing[:3, 2]
+    closing[:3, 3] += config.grasp_depth_offset_m * approach
+    if approach[2] < 0.0 and closing[2, 3] < config.min_grasp_z_m:
+        closing[:3, 3] -= (config.min_grasp_z_m - closing[2, 3]) / -approach[2] * approach
+    return closing
+
+
+def check_grasp(target: GraspTarget, config: PickConfig) -> GraspCheck:
+    """Accept the grasp, or refuse it naming the first limit it breaks (quality, pose, workspace, opening, reach)."""
+    T = target.T_base_grasp
+    if not math.isfinite(target.quality) or target.quality < config.min_quality:
+        return GraspCheck(False, f"quality {target.quality:.3f} is below min_quality {config.min_quality:.3f}")
+    if not _is_rigid(T):
+        return GraspCheck(False, "the grasp pose is not a finite rigid transform")
+    position = T[:3, 3]
+    low, high = np.asarray(config.workspace_min_m), np.asarray(config.workspace_max_m)
+    if np.any(position < low) or np.any(position > high):
+        return GraspCheck(
+            False,
+            f"grasp point ({position[0]:.3f}, {position[1]:.3f}, {position[2]:.3f}) m is outside the workspace "
+            f"{list(config.workspace_min_m)} .. {list(config.workspace_max_m)}",
+        )
+    if not math.isfinite(target.opening_m) or target.opening_m < 0.0:
+        return GraspCheck(False, f"opening {target.opening_m} m is not a non-negative width")
+    if target.opening_m > config.max_opening_m:
+        return GraspCheck(
+            False, f"opening {target.opening_m:.3f} m exceeds the gripper's maximum {config.max_opening_m:.3f} m"
+        )
+    tilt_rad = approach_tilt_rad(T)
+    if tilt_rad > config.max_approach_tilt_rad:
+        return GraspCheck(
+            False,
+            f"approach is {math.degrees(tilt_rad):.1f} deg from straight down "
+            f"(at most {math.degrees(config.max_approach_tilt_rad):.1f} deg)",
+        )
+    plan = plan_pick(target, config)
+    for name, hand in (("pre-grasp", plan.pregrasp_hand), ("grasp", plan.grasp_hand), ("lift", plan.lift_hand)):
+        distance_m = float(np.linalg.norm(hand[:3, 3]))
+        if distance_m > config.max_reach_m:
+            return GraspCheck(
+                False, f"{name} hand position is {distance_m:.3f} m from the base, beyond reach {config.max_reach_m} m"
+            )
+    return GraspCheck(True)
+
+
+def plan_pick(
+    target: GraspTarget, config: PickConfig, T_base_hand_reference: NDArray[np.floating] | None = None
+) -> PickPlan:
+    """Hand poses of the pick: pre-grasp, grasp (closing pose), lift; and the opening to set.
+
+    Of the grasp and its half-turn about the approach, the one whose hand orientation is closer to
+    ``T_base_hand_reference`` (e.g. the observation pose) is used, so the wrist never turns more
+    than a quarter turn. Without a reference the grasp is used as given.
+    """
+    closing = closing_pose(target.T_base_grasp, config)
+    if T_base_hand_reference is not None:
+        flipped = yaw_flipped(closing)
+        reference = np.asarray(T_base_hand_reference, dtype=np.float64)
+        if rotation_between_rad(reference, flipped) < rotation_between_rad(reference, closing):
+            closing = flipped
+    grasp_hand = hand_pose_from_grasp(closing, config.tool_offset_m)
+    pregrasp_hand = grasp_hand.copy()
+    pregrasp_hand[:3, 3] -= config.pregrasp_distance_m * grasp_hand[:3, 2]
+    lift_hand = grasp_hand.copy()
+    lift_hand[2, 3] += config.lift_distance_m
+    opening_m = min(config.max_opening_m, max(0.0, target.opening_m) + config.opening_margin_m)
+    return PickPlan(closing, pregrasp_hand, grasp_hand, lift_hand, opening_m)
+
+
+def select_grasp(targets: Sequence[GraspTarget], config: PickConfig) -> tuple[int | None, list[GraspCheck]]:
+    """Index of the highest-quality grasp that passes :func:`check_grasp` (None if none), and every check.
+
+    Checks are returned in the order of ``targets``; ties in quality keep that order.
+    """
+    checks = [check_grasp(target, config) for target in targets]
+    def rank(index: int) -> float:
+        quality = targets[index].quality
+        return -quality if math.isfinite(quality) else math.inf
+
+    order = sorted(range(len(targets)), key=rank)
+    for index in order:
+        if checks[index].accepted:
+            return index, checks
+    return None, checks

@@ -1,0 +1,32 @@
+# Parameters of the AE-GDN grasp detector (aegdn_ros detector); the values are the node's defaults.
+# Use: ros2 run aegdn_ros detector --ros-args --params-file <this file> [-p name:=value ...]
+# Descriptions, ranges and frames: src/aegdn_ros/README.md (or `ros2 param describe /detector <name>`).
+/**:
+  ros__parameters:
+    # Network (read-only: set at start-up)
+    weights: ""                 # checkpoint; empty = the shipped weights
+    modality: ""                # depth | rgb | rgbd; empty = the checkpoint's
+    device: "cpu"               # cpu | cuda | cuda:N
+    input_size: 0               # px, multiple of 12; 0 = the checkpoint's
+    # Where to look and which grasps to keep
+    crop_size: 0                # px square centre crop; 0 = the largest that fits
+    crop_offset: [0, 0]         # px [dx, dy]
+    roi: [0, 0, 0, 0]           # px [x, y, width, height]; width or height 0 = none
+    depth_radius: 5             # px half-window for the median grasp depth
+    quality_threshold: 0.2
+    max_grasps: 5
+    min_peak_distance: 20       # network px
+    # Inputs
+    sync_slop: 0.03             # s between paired colour and depth stamps
+    qos_depth: 5                # read-only
+    qos_reliability: "best_effort"  # best_effort | reliable (read-only)
+    publish_debug_image: false
+    # Camera pose (SPEC section 7)
+    eye_in_hand: true           # read-only
+    hand_camera_transform: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]   # hand -> optical, [x y z qx qy qz qw]
+    base_camera_transform: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]   # fixed camera: optical frame in base_frame
+    base_frame: "base_link"
+    hand_pose_tolerance: 0.05   # s
+    # Reporting
+    diagnostic_period: 1.0      # s (read-only)
+    error_log_period: 5.0       # s per kind of problem

@@ -1,0 +1,302 @@
+"""The executor as a process (``ros2 run aegdn_ros executor``) against a fake arm served from this test.
+
+The fake serves ``move_hand``, ``set_gripper`` and ``get_grasp_outcome``, records every call, keeps a
+clock that advances one second per motion, and streams the scripted ``/grasps`` like a detector would:
+stamped with its clock (fresh) or half a second behind it (images taken before the arm arrived).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from aegdn_interfaces.msg import Grasp, GraspArray
+from aegdn_interfaces.srv import ExecuteGrasp, GetGraspOutcome, MoveHand, PickObjects, SetGripper
+from aegdn_ros.conversions import matrix_to_pose, ns_to_time, pose_to_matrix
+
+OBSERVATION = np.array([[1.0, 0, 0, 0.435], [0, -1.0, 0, 0], [0, 0, -1.0, 0.54], [0, 0, 0, 1.0]])
+GRASP_POINT_M = (0.5, 0.05, 0.04)
+TOOL_OFFSET_M = 0.1034
+DEPTH_OFFSET_M = 0.015
+PREGRASP_M = 0.10
+LIFT_M = 0.15
+NS_PER_S = 1_000_000_000
+STALE_NS = NS_PER_S // 2
+CALL_TIMEOUT_S = 30.0
+START_TIMEOUT_S = 30.0
+
+
+def top_down_grasp(opening_m: float, quality: float = 0.9) -> Grasp:
+    """A grasp at ``GRASP_POINT_M`` approaching straight down, fingers closing along base y."""
+    T = np.eye(4)
+    T[:3, 0] = (-1.0, 0.0, 0.0)
+    T[:3, 1] = (0.0, 1.0, 0.0)
+    T[:3, 2] = (0.0, 0.0, -1.0)
+    T[:3, 3] = GRASP_POINT_M
+    return Grasp(pose=matrix_to_pose(T), opening_width_m=opening_m, jaw_size_m=opening_m / 2, quality=quality)
+
+
+@dataclass
+class Call:
+    """One request the fake arm served."""
+
+    service: str
+    straight: bool = False
+    close: bool = False
+    opening_m: float = math.nan
+    T: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+class FakeArm(Node):
+    """Serves the arm's services, records calls, streams the scripted grasps at 20 Hz."""
+
+    def __init__(self, context: Context) -> None:
+        super().__init__("fake_arm", context=context)
+        group = ReentrantCallbackGroup()
+        self.calls: list[Call] = []
+        self.lock = threading.Lock()
+        self.clock_ns = 100 * NS_PER_S
+        self.grasps: list[Grasp] = []
+        self.stale = False
+        self.clear_on_success = False
+        self.create_service(MoveHand, "move_hand", self._on_move, callback_group=group)
+        self.create_service(SetGripper, "set_gripper", self._on_gripper, callback_group=group)
+        self.create_service(GetGraspOutcome, "get_grasp_outcome", self._on_outcome, callback_group=group)
+        self.grasps_pub = self.create_publisher(GraspArray, "grasps", 10)
+        self.create_timer(0.05, self._stream, callback_group=group)
+
+    def reset(self, grasps: list[Grasp], stale: bool = False, clear_on_success: bool = False) -> None:
+        with self.lock:
+            self.calls.clear()
+            self.grasps, self.stale, self.clear_on_success = grasps, stale, clear_on_success
+
+    def _stream(self) -> None:
+        with self.lock:
+            stamp_ns = self.clock_ns - (STALE_NS if self.stale else 0)
+            msg = GraspArray(header=Header(stamp=ns_to_time(stamp_ns), frame_id="base_link"), grasps=list(self.grasps))
+        self.grasps_pub.publish(msg)
+
+    def _on_move(self, request: MoveHand.Request, response: MoveHand.Response) -> MoveHand.Response:
+        with self.lock:
+            self.clock_ns += NS_PER_S
+            self.calls.append(Call("move", straight=request.straight_line, T=pose_to_matrix(request.target.pose)))
+            response.stamp = ns_to_time(self.clock_ns)
+        response.reached, response.message = True, "reached"
+        return response
+
+    def _on_gripper(self, request: SetGripper.Request, response: SetGripper.Response) -> SetGripper.Response:
+        with self.lock:
+            self.calls.append(Call("gripper", close=request.close, opening_m=request.opening_m))
+        response.success, response.width_m, response.message = True, 0.0 if request.close else request.opening_m, "ok"
+        return response
+
+    def _on_outcome(self, request: GetGraspOutcome.Request, response: GetGraspOutcome.Response) -> object:
+        with self.lock:
+            self.calls.append(Call("outcome"))
+            if self.clear_on_success:
+                self.grasps = []
+        response.available = True
+        response.outcome.success, response.outcome.object_name, response.outcome.message = True, "duck", "held"
+        return response
+
+    def stages(self) -> list[str]:
+        """The recorded calls named as pick stages."""
+        names = []
+        with self.lock:
+            calls = list(self.calls)
+        for call in calls:
+            if call.service == "move" and np.allclose(call.T, OBSERVATION, atol=1e-6):
+                names.append("observe")
+            elif call.service == "move" and not call.straight:
+                names.append("pre-grasp")
+            elif call.service == "move":
+                names.append("lift" if "descend" in names else "descend")
+            elif call.service == "gripper":
+                names.append("close" if call.close else ("release" if "close" in names else "open"))
+            else:
+                names.append(call.service)
+        return names
+
+    def moves(self) -> list[Call]:
+        with self.lock:
+            return [call for call in self.calls if call.service == "move"]
+
+
+@dataclass
+class Harness:
+    arm: FakeArm
+    client: Node
+    log_path: Path
+
+    def call(self, service_type: type, name: str, request: object) -> object:
+        client = self.client.create_client(service_type, name)
+        try:
+            assert client.wait_for_service(timeout_sec=START_TIMEOUT_S), f"{name} never appeared"
+            future = client.call_async(request)
+            done = threading.Event()
+            future.add_done_callback(lambda _: done.set())
+            assert done.wait(CALL_TIMEOUT_S), f"{name} did not answer; executor log:\n{self.log()}"
+            return future.result()
+        finally:
+            self.client.destroy_client(client)
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+
+@pytest.fixture(scope="module")
+def harness(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Harness]:
+    assert os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") == "LOCALHOST"
+    log_path = tmp_path_factory.mktemp("executor") / "executor.log"
+    context = Context()
+    rclpy.init(context=context)
+    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    arm = FakeArm(context)
+    client = Node("executor_test_client", context=context)
+    executor.add_node(arm)
+    executor.add_node(client)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    env = {**os.environ, "RCUTILS_LOGGING_BUFFERED_STREAM": "0", "RCUTILS_COLORIZED_OUTPUT": "0"}
+    command = [
+        "ros2", "run", "aegdn_ros", "executor", "--ros-args",
+        "-p", "observation_timeout:=2.0", "-p", "service_timeout:=10.0",
+        "-p", f"grasp_depth_offset_m:={DEPTH_OFFSET_M}", "-p", "max_consecutive_failures:=3",
+    ]  # fmt: skip
+    with log_path.open("w") as log:
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    try:
+        yield Harness(arm, client, log_path)
+    finally:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+        executor.shutdown()
+        arm.destroy_node()
+        client.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_a_pick_runs_observe_pregrasp_descend_close_lift_outcome_and_back(harness: Harness) -> None:
+    harness.arm.reset([top_down_grasp(0.04)])
+    response = harness.call(PickObjects, "/executor/pick", PickObjects.Request())
+    assert response.success, response.message
+    assert harness.arm.stages() == [
+        "observe", "open", "pre-grasp", "descend", "close", "lift", "outcome", "release", "observe",
+    ]  # fmt: skip
+    (attempt,) = response.attempts
+    assert attempt.executed
+    assert attempt.stage == "done"
+    assert attempt.outcome_available
+    assert attempt.outcome.object_name == "duck"
+
+
+def test_the_pick_moves_the_hand_through_the_planned_waypoints(harness: Harness) -> None:
+    harness.arm.reset([top_down_grasp(0.04)])
+    harness.call(PickObjects, "/executor/pick", PickObjects.Request())
+    _, pregrasp, descend, lift, _ = harness.arm.moves()
+    x, y, z = GRASP_POINT_M
+    hand_z = z - DEPTH_OFFSET_M + TOOL_OFFSET_M
+    np.testing.assert_allclose(descend.T[:3, 3], [x, y, hand_z], atol=1e-6)
+    np.testing.assert_allclose(pregrasp.T[:3, 3], [x, y, hand_z + PREGRASP_M], atol=1e-6)
+    np.testing.assert_allclose(lift.T[:3, 3], [x, y, hand_z + LIFT_M], atol=1e-6)
+    assert [pregrasp.straight, descend.straight, lift.straight] == [False, True, True]
+    # The wrist takes the half-turn nearer the observation pose: fingers along -Y, as observed.
+    np.testing.assert_allclose(descend.T[:3, 1], [0.0, -1.0, 0.0], atol=1e-6)
+    opening = next(c for c in harness.arm.calls if c.service == "gripper" and not c.close).opening_m
+    assert opening == pytest.approx(0.05, abs=1e-6)
+
+
+def test_a_grasp_wider_than_the_gripper_is_rejected_with_its_reason_and_never_executed(harness: Harness) -> None:
+    harness.arm.reset([top_down_grasp(0.2)])
+    response = harness.call(PickObjects, "/executor/pick", PickObjects.Request())
+    assert not response.success
+    (attempt,) = response.attempts
+    assert not attempt.executed
+    assert attempt.stage == "check"
+    assert "opening 0.200 m exceeds the gripper's maximum 0.080 m" in attempt.message
+    assert harness.arm.stages() == ["observe"]
+    deadline = time.monotonic() + 5.0
+    while "grasp rejected, not executed: #0: opening 0.200 m exceeds" not in harness.log():
+        assert time.monotonic() < deadline, harness.log()
+        time.sleep(0.1)
+
+
+def test_execute_refuses_a_grasp_wider_than_the_gripper_without_moving(harness: Harness) -> None:
+    harness.arm.reset([])
+    request = ExecuteGrasp.Request(header=Header(frame_id="base_link"), grasp=top_down_grasp(0.2))
+    response = harness.call(ExecuteGrasp, "/executor/execute", request)
+    assert not response.success
+    assert "exceeds the gripper's maximum" in response.message
+    assert harness.arm.calls == []
+
+
+def test_execute_runs_a_given_grasp_without_observing_first(harness: Harness) -> None:
+    harness.arm.reset([])
+    request = ExecuteGrasp.Request(header=Header(frame_id="base_link"), grasp=top_down_grasp(0.03))
+    response = harness.call(ExecuteGrasp, "/executor/execute", request)
+    assert response.success, response.message
+    assert harness.arm.stages() == ["open", "pre-grasp", "descend", "close", "lift", "outcome", "release", "observe"]
+
+
+def test_grasps_from_images_older_than_the_arrival_are_ignored(harness: Harness) -> None:
+    harness.arm.reset([top_down_grasp(0.04)], stale=True)
+    response = harness.call(PickObjects, "/executor/pick", PickObjects.Request())
+    (attempt,) = response.attempts
+    assert attempt.stage == "detect"
+    assert not attempt.executed
+    assert "no grasps from an image newer than the observation" in attempt.message
+    assert harness.arm.stages() == ["observe"]
+
+
+def test_the_trigger_service_picks_in_the_configured_mode(harness: Harness) -> None:
+    harness.arm.reset([top_down_grasp(0.04)])
+    response = harness.call(Trigger, "/executor/trigger", Trigger.Request())
+    assert response.success, response.message
+    assert "1 of 1 pick(s) held" in response.message
+
+
+def set_mode(harness: Harness, mode: str) -> SetParameters.Response:
+    value = Parameter(name="mode", value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=mode))
+    return harness.call(SetParameters, "/executor/set_parameters", SetParameters.Request(parameters=[value]))
+
+
+def test_multi_object_mode_picks_until_no_grasp_is_detected(harness: Harness) -> None:
+    result = set_mode(harness, "multi")
+    assert result.results[0].successful, result.results[0].reason
+    harness.arm.reset([top_down_grasp(0.04)], clear_on_success=True)
+    try:
+        response = harness.call(PickObjects, "/executor/pick", PickObjects.Request(max_picks=5))
+    finally:
+        set_mode(harness, "single")
+    assert response.success, response.message
+    assert [a.executed for a in response.attempts] == [True, False]
+    assert "table clear" in response.message
+
+
+def test_an_invalid_mode_is_refused_at_run_time(harness: Harness) -> None:
+    result = set_mode(harness, "juggle")
+    assert not result.results[0].successful
+    assert "parameter 'mode' must be one of ['single', 'multi']" in result.results[0].reason

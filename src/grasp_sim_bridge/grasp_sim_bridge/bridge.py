@@ -1,0 +1,642 @@
+"""The simulator's ROS 2 face: the wrist camera and arm state out, motion and gripper commands in.
+
+One thread owns the :class:`~grasp_sim_bridge.world.SimWorld` (pybullet and its EGL context are not
+shared between threads): while no command runs it steps the physics in real time, publishes ``/clock``
+at ``clock_rate`` and, at ``frame_rate``, renders a frame and publishes it with the arm state, every
+message stamped with the same simulated time. Commands from the service callbacks (their own
+reentrant group, so a long motion never blocks another callback) are queued to that thread and run
+one at a time, as fast as the CPU allows; no frames are published while one runs.
+
+Topics (names relative, so a namespace or remapping moves them):
+- ``camera/color/image_raw`` (``rgb8``), ``camera/aligned_depth_to_color/image_raw`` (``32FC1``, metres,
+  NaN where nothing was hit), ``camera/color/camera_info``: the eye-in-hand camera;
+- ``hand_pose`` (``geometry_msgs/PoseStamped``, the ``panda_hand`` flange in ``base_frame``) and
+  ``joint_states``: stamped like the images, also after every command;
+- ``/clock``: simulated time, for nodes started with ``use_sim_time:=true``;
+- ``grasp_outcome`` (``aegdn_interfaces/GraspOutcome``): each judged grasp.
+
+Services (``aegdn_interfaces``): ``move_hand`` (``MoveHand``: free-space or straight-line move of the
+hand; ``reached`` false with the reason when the target is out of reach, the arm then does not move),
+``set_gripper`` (``SetGripper``), ``reset_scene`` (``ResetScene``: seed, object count, split) and
+``get_grasp_outcome`` (``GetGraspOutcome``: hold, then judge the object lifted by the last close).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, NamedTuple, TypeVar
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from numpy.typing import NDArray
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Header
+
+from aegdn_core.errors import InputError
+from aegdn_interfaces.msg import GraspOutcome as GraspOutcomeMsg
+from aegdn_interfaces.srv import GetGraspOutcome, MoveHand, ResetScene, SetGripper
+from aegdn_ros.conversions import array_to_image, matrix_to_pose, ns_to_time, pose_to_matrix
+from aegdn_ros.errors import ConversionError
+from grasp_sim_bridge.config import SimConfig
+from grasp_sim_bridge.frames import FINGERTIP_CENTRE_IN_HAND_M
+from grasp_sim_bridge.records import Frame
+from grasp_sim_bridge.world import SimWorld
+
+__all__ = [
+    "BRIDGE_PARAMETERS",
+    "CAMERA_INFO_TOPIC",
+    "COLOR_TOPIC",
+    "DEPTH_TOPIC",
+    "GET_OUTCOME_SERVICE",
+    "HAND_POSE_TOPIC",
+    "JOINT_STATES_TOPIC",
+    "MOVE_HAND_SERVICE",
+    "OUTCOME_TOPIC",
+    "RESET_SCENE_SERVICE",
+    "SET_GRIPPER_SERVICE",
+    "BridgeConfig",
+    "BridgeParameter",
+    "SimBridgeNode",
+    "bridge_config_from_values",
+    "main",
+]
+
+NODE_NAME = "bridge"
+COLOR_TOPIC = "camera/color/image_raw"
+DEPTH_TOPIC = "camera/aligned_depth_to_color/image_raw"
+CAMERA_INFO_TOPIC = "camera/color/camera_info"
+HAND_POSE_TOPIC = "hand_pose"
+JOINT_STATES_TOPIC = "joint_states"
+CLOCK_TOPIC = "/clock"
+OUTCOME_TOPIC = "grasp_outcome"
+MOVE_HAND_SERVICE = "move_hand"
+SET_GRIPPER_SERVICE = "set_gripper"
+RESET_SCENE_SERVICE = "reset_scene"
+GET_OUTCOME_SERVICE = "get_grasp_outcome"
+
+COMMAND_WALL_TIMEOUT_S = 120.0
+"""Longest a service callback waits for the sim thread (a command's own timeout is in simulated time)."""
+DEFAULT_MOTION_TIMEOUT_S = 10.0
+"""Simulated seconds a motion may take when the request gives no positive ``timeout_s``."""
+MAX_IDLE_STEP_S = 0.1
+"""Most simulated time one idle tick catches up, so a stalled process never runs a long burst."""
+LIFTED_MIN_M = 0.01
+"""Height gain above which an object counts as lifted (named in the outcome) even if not held."""
+TARGET_NEAR_M = 0.05
+"""An object within this distance of the fingertips when they close is the grasp's target."""
+START_TIMEOUT_S = 60.0
+_NS_PER_S = 1_000_000_000
+_SPLITS = ("test", "train")
+_RELIABILITIES = ("reliable", "best_effort")
+_RENDERERS = ("auto", "egl", "tiny")
+_OUTPUT_QUEUE_DEPTH = 10
+
+_Result = TypeVar("_Result")
+_JointState = tuple[tuple[str, ...], NDArray[np.float64], NDArray[np.float64]]
+
+
+class BridgeParameter(NamedTuple):
+    """One parameter of the bridge: its name, default value and description."""
+
+    name: str
+    default: bool | int | float | str
+    description: str
+
+
+BRIDGE_PARAMETERS: tuple[BridgeParameter, ...] = (
+    BridgeParameter("frame_rate", 5.0, "Camera frames per second of wall time while idle (a 640x480 render takes "
+                    "0.1-0.2 s of one core)."),
+    BridgeParameter("clock_rate", 50.0, "/clock messages per second of wall time while idle."),
+    BridgeParameter("render_only_when_subscribed", True, "Render only while an image topic has a subscriber "
+                    "(camera info, hand pose and joint states are published at frame_rate regardless)."),
+    BridgeParameter("seed", 0, "Seed of the first scene (later scenes come from reset_scene)."),
+    BridgeParameter("object_count", 1, "Objects in the first scene; 0 starts with an empty table."),
+    BridgeParameter("split", "test", "Object split of the first scene: test (held-out objects) or train."),
+    BridgeParameter("renderer", "auto", "auto (EGL plugin if it loads, else tiny), egl or tiny."),
+    BridgeParameter("randomize_appearance", False, "Random light per frame and random colours per scene."),
+    BridgeParameter("depth_noise_std", 0.0, "Standard deviation (m) of Gaussian noise on valid depth pixels."),
+    BridgeParameter("image_width", 640, "Camera image width (px)."),
+    BridgeParameter("image_height", 480, "Camera image height (px)."),
+    BridgeParameter("vertical_fov_deg", 58.0, "Camera vertical field of view (deg; RealSense D435 colour: 58)."),
+    BridgeParameter("hold_time", 1.0, "Simulated seconds a lifted object must stay held before it is judged."),
+    BridgeParameter("remove_held_objects", True, "Take an object out of the scene once it is judged held (the "
+                    "simulated bin), so clutter clears."),
+    BridgeParameter("base_frame", "base_link", "Frame of hand_pose and of MoveHand targets (the robot base)."),
+    BridgeParameter("camera_frame", "camera_color_optical_frame", "frame_id of the images and camera info."),
+    BridgeParameter("image_qos_reliability", "reliable", "reliable (reaches best_effort and reliable "
+                    "subscribers) or best_effort."),
+)
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """The bridge's settings, checked; built by :func:`bridge_config_from_values`."""
+
+    frame_rate_hz: float
+    clock_rate_hz: float
+    render_only_when_subscribed: bool
+    seed: int
+    object_count: int
+    split: str
+    remove_held_objects: bool
+    base_frame: str
+    camera_frame: str
+    image_reliability: str
+    sim: SimConfig
+
+
+def _number(values: Mapping[str, Any], name: str, low: float, high: float) -> float:
+    value = values[name]
+    if isinstance(value, bool) or not isinstance(value, int | float) or not low <= value <= high:
+        raise InputError(f"parameter {name!r} must be a number in [{low}, {high}], got {value!r}")
+    return float(value)
+
+
+def _integer(values: Mapping[str, Any], name: str, low: int) -> int:
+    value = values[name]
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise InputError(f"parameter {name!r} must be an integer >= {low}, got {value!r}")
+    return value
+
+
+def _choice(values: Mapping[str, Any], name: str, choices: tuple[str, ...]) -> str:
+    value = values[name]
+    if value not in choices:
+        raise InputError(f"parameter {name!r} must be one of {', '.join(choices)}, got {value!r}")
+    return str(value)
+
+
+def _flag(values: Mapping[str, Any], name: str) -> bool:
+    value = values[name]
+    if not isinstance(value, bool):
+        raise InputError(f"parameter {name!r} must be true or false, got {value!r}")
+    return value
+
+
+def _frame(values: Mapping[str, Any], name: str) -> str:
+    value = values[name]
+    if not isinstance(value, str) or not value:
+        raise InputError(f"parameter {name!r} must be a non-empty frame name, got {value!r}")
+    return value
+
+
+def bridge_config_from_values(values: Mapping[str, Any]) -> BridgeConfig:
+    """Check every parameter value and build the config; an :class:`InputError` names the parameter."""
+    sim = SimConfig(
+        image_width_px=_integer(values, "image_width", 1),
+        image_height_px=_integer(values, "image_height", 1),
+        vertical_fov_deg=_number(values, "vertical_fov_deg", 1.0, 170.0),
+        renderer=_choice(values, "renderer", _RENDERERS),  # type: ignore[arg-type]
+        randomize_appearance=_flag(values, "randomize_appearance"),
+        depth_noise_std_m=_number(values, "depth_noise_std", 0.0, 1.0),
+        hold_time_s=_number(values, "hold_time", 0.0, 60.0),
+    )
+    return BridgeConfig(
+        frame_rate_hz=_number(values, "frame_rate", 0.1, 60.0),
+        clock_rate_hz=_number(values, "clock_rate", 1.0, 1000.0),
+        render_only_when_subscribed=_flag(values, "render_only_when_subscribed"),
+        seed=_integer(values, "seed", 0),
+        object_count=_integer(values, "object_count", 0),
+        split=_choice(values, "split", _SPLITS),
+        remove_held_objects=_flag(values, "remove_held_objects"),
+        base_frame=_frame(values, "base_frame"),
+        camera_frame=_frame(values, "camera_frame"),
+        image_reliability=_choice(values, "image_qos_reliability", _RELIABILITIES),
+        sim=sim,
+    )
+
+
+def _stamp_ns(world: SimWorld) -> int:
+    return round(world.sim_time_s * _NS_PER_S)
+
+
+class _Job:
+    """A command for the sim thread and, once it ran, its result or the exception it raised."""
+
+    def __init__(self, work: Callable[[SimWorld], Any]) -> None:
+        self.work = work
+        self.done = threading.Event()
+        self.result: Any = None
+        self.error: BaseException | None = None
+
+
+class _SimThread:
+    """The one thread that touches pybullet: builds the world, runs commands, steps and ticks when idle.
+
+    ``on_tick(world, frame_due)`` runs at ``clock_rate`` while idle; ``after_command(world)`` after each
+    command; ``on_start(world)`` once the world is built. All run in this thread, which ends quietly
+    once ``ros_ok()`` turns false (Ctrl-C shuts the ROS context down before the node is closed).
+    """
+
+    def __init__(
+        self,
+        config: BridgeConfig,
+        on_start: Callable[[SimWorld], None],
+        on_tick: Callable[[SimWorld, bool], None],
+        after_command: Callable[[SimWorld], None],
+        ros_ok: Callable[[], bool],
+    ) -> None:
+        self._config = config
+        self._ros_ok = ros_ok
+        self._on_start = on_start
+        self._on_tick = on_tick
+        self._after_command = after_command
+        self._jobs: queue.Queue[_Job | None] = queue.Queue()
+        self._ready = threading.Event()
+        self._start_error: BaseException | None = None
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name="sim", daemon=True)
+
+    def start(self) -> None:
+        """Start the thread and wait for the world; re-raise what stopped it from being built."""
+        self._thread.start()
+        if not self._ready.wait(START_TIMEOUT_S):
+            raise InputError(f"the simulated world was not ready within {START_TIMEOUT_S:.0f} s")
+        if self._start_error is not None:
+            raise self._start_error
+
+    def call(self, work: Callable[[SimWorld], _Result], timeout_s: float = COMMAND_WALL_TIMEOUT_S) -> _Result:
+        """Run ``work(world)`` in the sim thread and return its result (or raise its exception)."""
+        if not (self._running and self._thread.is_alive()):
+            raise InputError("the simulator is not running")
+        job = _Job(work)
+        self._jobs.put(job)
+        if not job.done.wait(timeout_s):
+            raise TimeoutError(f"the simulator did not finish the command within {timeout_s:.0f} s")
+        if job.error is not None:
+            raise job.error
+        return job.result  # type: ignore[no-any-return]
+
+    def stop(self) -> None:
+        """Finish the running command, close the world and end the thread."""
+        self._running = False
+        self._jobs.put(None)
+        self._thread.join(timeout=START_TIMEOUT_S)
+
+    def _run(self) -> None:
+        try:
+            world = SimWorld(self._config.sim, seed=self._config.seed)
+        except BaseException as err:  # handed to start(), which raises it in the node's thread
+            self._start_error = err
+            self._ready.set()
+            return
+        try:
+            self._on_start(world)
+        except BaseException as err:
+            self._start_error = err
+            world.close()
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            self._loop(world)
+        finally:
+            world.close()
+            # Commands still queued are answered, so no service callback waits for its full timeout.
+            while not self._jobs.empty():
+                job = self._jobs.get_nowait()
+                if job is not None:
+                    job.error = InputError("the simulator shut down")
+                    job.done.set()
+
+    def _loop(self, world: SimWorld) -> None:
+        tick_s = 1.0 / self._config.clock_rate_hz
+        frame_period_s = 1.0 / self._config.frame_rate_hz
+        time_step_s = self._config.sim.time_step_s
+        now = time.monotonic()
+        next_tick, next_frame, stepped_until = now, now, now
+        while self._running and self._ros_ok():
+            try:
+                job = self._jobs.get(timeout=max(0.0, next_tick - time.monotonic()))
+            except queue.Empty:
+                job = None
+            now = time.monotonic()
+            if job is not None:
+                self._execute(world, job)
+                # The command advanced simulated time itself: idle stepping restarts from now.
+                stepped_until = time.monotonic()
+                continue
+            if not self._running:
+                break
+            steps = int(min(now - stepped_until, MAX_IDLE_STEP_S) / time_step_s)
+            if steps > 0:
+                world.step(steps)
+                stepped_until = max(stepped_until + steps * time_step_s, now - MAX_IDLE_STEP_S)
+            frame_due = now >= next_frame
+            if frame_due:
+                next_frame = max(next_frame + frame_period_s, now)
+            try:
+                self._on_tick(world, frame_due)
+            except Exception:
+                if self._ros_ok():
+                    raise
+                break  # the context went down between the check and the publish
+            next_tick = max(next_tick + tick_s, now)
+
+    def _execute(self, world: SimWorld, job: _Job) -> None:
+        try:
+            job.result = job.work(world)
+            self._after_command(world)
+        except BaseException as err:  # handed to the waiting callback, which turns it into a response
+            job.error = err
+        finally:
+            job.done.set()
+
+
+@dataclass(frozen=True)
+class _ClosedGrasp:
+    """What the sim recorded when the fingers last closed: rest heights and the nearest object."""
+
+    rest_z_m: dict[int, float]
+    target_name: str
+
+
+def _centre_z_m(world: SimWorld, body: int) -> float:
+    return float(world.client.getBasePositionAndOrientation(body)[0][2])
+
+
+def _distance_to_box_m(world: SimWorld, body: int, point: NDArray[np.float64]) -> float:
+    low, high = (np.asarray(corner, dtype=np.float64) for corner in world.client.getAABB(body))
+    return float(np.linalg.norm(np.maximum(np.maximum(low - point, 0.0), point - high)))
+
+
+class SimBridgeNode(Node):
+    """Publishes the simulated camera and arm, serves motion, gripper, scene and outcome requests."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        for parameter in BRIDGE_PARAMETERS:
+            self.declare_parameter(
+                parameter.name,
+                parameter.default,
+                ParameterDescriptor(name=parameter.name, description=parameter.description, read_only=True),
+            )
+        values = {p.name: self.get_parameter(p.name).value for p in BRIDGE_PARAMETERS}
+        self._config = bridge_config_from_values(values)
+        self._object_names: dict[int, str] = {}
+        self._closed: _ClosedGrasp | None = None  # touched only in the sim thread
+        self._camera_info: CameraInfo | None = None
+        self._last_joint_state: _JointState = ((), np.zeros(0), np.zeros(0))
+        self._create_publishers()
+        self._sim = _SimThread(self._config, self._on_sim_start, self._on_tick, self._publish_state, self.context.ok)
+        self._sim.start()
+        group = ReentrantCallbackGroup()
+        self.create_service(MoveHand, MOVE_HAND_SERVICE, self._on_move_hand, callback_group=group)
+        self.create_service(SetGripper, SET_GRIPPER_SERVICE, self._on_set_gripper, callback_group=group)
+        self.create_service(ResetScene, RESET_SCENE_SERVICE, self._on_reset_scene, callback_group=group)
+        self.create_service(GetGraspOutcome, GET_OUTCOME_SERVICE, self._on_get_outcome, callback_group=group)
+        config = self._config
+        self.get_logger().info(
+            f"bridge ready: {config.sim.image_width_px}x{config.sim.image_height_px} frames at "
+            f"{config.frame_rate_hz:g} Hz, /clock at {config.clock_rate_hz:g} Hz, first scene seed {config.seed} "
+            f"with {config.object_count} {config.split} object(s); services {MOVE_HAND_SERVICE}, "
+            f"{SET_GRIPPER_SERVICE}, {RESET_SCENE_SERVICE}, {GET_OUTCOME_SERVICE}"
+        )
+
+    def close(self) -> None:
+        """Stop the sim thread (finishing its command) and close the world; call before destroy_node."""
+        self._sim.stop()
+
+    # --- publishing (sim thread) ------------------------------------------------------------------
+
+    def _create_publishers(self) -> None:
+        reliable = self._config.image_reliability == "reliable"
+        reliability = ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT
+        sensor_qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=2, reliability=reliability, durability=DurabilityPolicy.VOLATILE
+        )
+        self._color_pub = self.create_publisher(Image, COLOR_TOPIC, sensor_qos)
+        self._depth_pub = self.create_publisher(Image, DEPTH_TOPIC, sensor_qos)
+        self._info_pub = self.create_publisher(CameraInfo, CAMERA_INFO_TOPIC, sensor_qos)
+        self._hand_pub = self.create_publisher(PoseStamped, HAND_POSE_TOPIC, sensor_qos)
+        self._joints_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, _OUTPUT_QUEUE_DEPTH)
+        self._clock_pub = self.create_publisher(Clock, CLOCK_TOPIC, _OUTPUT_QUEUE_DEPTH)
+        self._outcome_pub = self.create_publisher(GraspOutcomeMsg, OUTCOME_TOPIC, _OUTPUT_QUEUE_DEPTH)
+
+    def _on_sim_start(self, world: SimWorld) -> None:
+        self._camera_info = self._make_camera_info(world.intrinsics)
+        self.get_logger().info(f"simulator rendering with {world.renderer_name}")
+        if self._config.object_count > 0:
+            self._reset(world, self._config.seed, self._config.object_count, self._config.split)
+
+    def _make_camera_info(self, K: NDArray[np.float64]) -> CameraInfo:
+        info = CameraInfo()
+        info.width, info.height = self._config.sim.image_width_px, self._config.sim.image_height_px
+        info.distortion_model = "plumb_bob"
+        info.d = [0.0] * 5
+        info.k = K.flatten().tolist()
+        info.r = np.eye(3).flatten().tolist()
+        info.p = np.hstack([K, np.zeros((3, 1))]).flatten().tolist()
+        return info
+
+    def _on_tick(self, world: SimWorld, frame_due: bool) -> None:
+        stamp = ns_to_time(_stamp_ns(world))
+        self._clock_pub.publish(Clock(clock=stamp))
+        if not frame_due:
+            return
+        wants_images = not self._config.render_only_when_subscribed or (
+            self._color_pub.get_subscription_count() + self._depth_pub.get_subscription_count() > 0
+        )
+        if wants_images:
+            self._publish_frame(world.render())
+        else:
+            self._publish_state(world)
+
+    def _publish_frame(self, frame: Frame) -> None:
+        stamp = ns_to_time(round(frame.sim_time_s * _NS_PER_S))
+        self._publish_arm(stamp, frame.T_base_hand, None)
+        camera_header = Header(stamp=stamp, frame_id=self._config.camera_frame)
+        info = self._camera_info
+        if info is not None:
+            info.header = camera_header
+            self._info_pub.publish(info)
+        self._depth_pub.publish(array_to_image(frame.depth_m, "32FC1", camera_header))
+        self._color_pub.publish(array_to_image(frame.rgb, "rgb8", camera_header))
+
+    def _publish_state(self, world: SimWorld) -> None:
+        stamp = ns_to_time(_stamp_ns(world))
+        self._clock_pub.publish(Clock(clock=stamp))
+        self._publish_arm(stamp, world.hand_pose(), world)
+        if self._camera_info is not None:
+            self._camera_info.header = Header(stamp=stamp, frame_id=self._config.camera_frame)
+            self._info_pub.publish(self._camera_info)
+
+    def _publish_arm(self, stamp: Any, T_base_hand: NDArray[np.float64], world: SimWorld | None) -> None:
+        self._hand_pub.publish(
+            PoseStamped(header=Header(stamp=stamp, frame_id=self._config.base_frame), pose=matrix_to_pose(T_base_hand))
+        )
+        state = self._last_joint_state if world is None else world.joint_state()
+        self._last_joint_state = state
+        names, positions, velocities = state
+        self._joints_pub.publish(
+            JointState(
+                header=Header(stamp=stamp, frame_id=self._config.base_frame),
+                name=list(names),
+                position=positions.tolist(),
+                velocity=velocities.tolist(),
+            )
+        )
+
+    # --- scene and grasp state (sim thread) -------------------------------------------------------
+
+    def _reset(self, world: SimWorld, seed: int, object_count: int, split: str) -> tuple[str, ...]:
+        scene = world.reset(seed=seed, n_objects=object_count, split=split)  # type: ignore[arg-type]
+        self._object_names = dict(zip(scene.body_ids, scene.names, strict=True))
+        self._closed = None
+        self._last_joint_state = world.joint_state()
+        return scene.names
+
+    def _close(self, world: SimWorld) -> float:
+        fingertips = (world.hand_pose() @ np.array([0.0, 0.0, FINGERTIP_CENTRE_IN_HAND_M, 1.0]))[:3]
+        distances = {body: _distance_to_box_m(world, body, fingertips) for body in world.object_ids}
+        nearest = min(distances, key=lambda body: distances[body], default=None)
+        near = nearest is not None and distances[nearest] < TARGET_NEAR_M
+        target = self._object_names.get(nearest, "") if near else ""
+        self._closed = _ClosedGrasp({body: _centre_z_m(world, body) for body in world.object_ids}, target)
+        return world.close_gripper()
+
+    def _judge(self, world: SimWorld) -> GraspOutcomeMsg | None:
+        closed, self._closed = self._closed, None
+        if closed is None:
+            return None
+        config = self._config.sim
+        msg = GraspOutcomeMsg(
+            header=Header(frame_id=self._config.base_frame),
+            lift_threshold_m=config.lift_height_m,
+            hold_time_s=config.hold_time_s,
+            target_name=closed.target_name,
+        )
+        bodies = [body for body in world.object_ids if body in closed.rest_z_m]
+        if not bodies:
+            world.step(math.ceil(config.hold_time_s / config.time_step_s))
+            msg.message = "no object in the scene"
+        else:
+            lifted = max(bodies, key=lambda body: _centre_z_m(world, body) - closed.rest_z_m[body])
+            outcome = world.grasp_outcome(lifted)
+            name = self._object_names.get(lifted, "")
+            msg.success = outcome.success
+            msg.object_name = name if outcome.height_gain_m >= LIFTED_MIN_M else ""
+            msg.lift_height_m = outcome.height_gain_m
+            msg.in_contact = outcome.in_contact
+            msg.message = f"{name}: {outcome.message}"
+            if outcome.success and self._config.remove_held_objects:
+                world.remove_object(lifted)
+                msg.message += "; removed from the scene"
+        msg.finger_width_m = float(np.sum(world.joint_state()[1][-2:]))
+        msg.header.stamp = ns_to_time(_stamp_ns(world))
+        self._outcome_pub.publish(msg)
+        return msg
+
+    # --- services (reentrant group; each waits for the sim thread) -------------------------------
+
+    def _on_move_hand(self, request: MoveHand.Request, response: MoveHand.Response) -> MoveHand.Response:
+        frame_id = request.target.header.frame_id
+        if frame_id and frame_id != self._config.base_frame:
+            response.message = f"target is in frame {frame_id!r}, not the base frame {self._config.base_frame!r}"
+            return response
+        try:
+            target = pose_to_matrix(request.target.pose)
+        except ConversionError as err:
+            response.message = f"unusable target: {err}"
+            return response
+        timeout_s = float(request.timeout_s) if request.timeout_s > 0.0 else DEFAULT_MOTION_TIMEOUT_S
+        straight = bool(request.straight_line)
+
+        def move(world: SimWorld) -> tuple[Any, int]:
+            result = world.move_hand_linear(target, timeout_s) if straight else world.move_hand_to(target, timeout_s)
+            return result, _stamp_ns(world)
+
+        try:
+            result, stamp_ns = self._sim.call(move)
+        except (InputError, TimeoutError) as err:
+            response.message = str(err)
+            return response
+        response.reached = result.reached
+        response.position_error_m = result.position_error_m
+        response.orientation_error_rad = result.orientation_error_rad
+        response.message = result.message
+        response.stamp = ns_to_time(stamp_ns)
+        return response
+
+    def _on_set_gripper(self, request: SetGripper.Request, response: SetGripper.Response) -> SetGripper.Response:
+        close, opening_m = bool(request.close), float(request.opening_m)
+
+        def actuate(world: SimWorld) -> tuple[bool, float, str]:
+            if close:
+                width_m = self._close(world)
+                held = "on something" if width_m > LIFTED_MIN_M / 10 else "fully: nothing between the fingers"
+                return True, width_m, f"closed {held} ({width_m * 1000:.1f} mm)"
+            result = world.set_gripper_opening(opening_m)
+            return result.reached, float(np.sum(world.joint_state()[1][-2:])), result.message
+
+        try:
+            response.success, response.width_m, response.message = self._sim.call(actuate)
+        except (InputError, TimeoutError) as err:
+            response.success, response.message = False, str(err)
+        return response
+
+    def _on_reset_scene(self, request: ResetScene.Request, response: ResetScene.Response) -> ResetScene.Response:
+        seed, count, split = int(request.seed), int(request.object_count), str(request.split)
+        try:
+            names = self._sim.call(lambda world: self._reset(world, seed, count, split))
+        except (InputError, TimeoutError) as err:
+            response.success, response.message = False, f"scene not reset: {err}"
+            return response
+        response.success, response.object_names = True, list(names)
+        response.message = f"seed {seed}, {split} split: {', '.join(names)}"
+        self.get_logger().info(f"new scene: {response.message}")
+        return response
+
+    def _on_get_outcome(
+        self, request: GetGraspOutcome.Request, response: GetGraspOutcome.Response
+    ) -> GetGraspOutcome.Response:
+        try:
+            outcome = self._sim.call(self._judge)
+        except (InputError, TimeoutError) as err:
+            response.available, response.outcome.message = False, str(err)
+            return response
+        if outcome is None:
+            response.available = False
+            response.outcome.message = "no grasp to judge: the gripper has not closed since the last reset or outcome"
+            return response
+        response.available, response.outcome = True, outcome
+        self.get_logger().info(f"grasp outcome: {'success' if outcome.success else 'failure'}: {outcome.message}")
+        return response
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the bridge until Ctrl-C; exit status 1 with one FATAL line when its parameters are unusable."""
+    rclpy.init(args=args)
+    executor = MultiThreadedExecutor(num_threads=4)
+    node: SimBridgeNode | None = None
+    status = 0
+    try:
+        node = SimBridgeNode()
+        executor.add_node(node)
+        executor.spin()
+    except InputError as err:
+        get_logger(NODE_NAME).fatal(f"cannot start: {err}")
+        status = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.close()
+        executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status

@@ -1,0 +1,677 @@
+"""The synthetic grasp dataset: wrist-camera views of simulated scenes, physics-verified labels, Jacquard layout.
+
+Run it as ``python -m grasp_sim_bridge.dataset_gen --out DIR --scenes N --workers W --seed S``
+(``--split test`` for the held-out objects, ``--resume`` to finish an interrupted run); see
+``src/grasp_sim_bridge/DATASET.md``.
+
+Scene ``i`` is a pure function of the settings and ``i``: its world is built fresh from seed
+``S + i`` (pybullet's results depend on a client's history, so no world is reused), its primary
+object is entry ``i`` of a seeded walk through the split's objects, and its labels come from
+:mod:`grasp_sim_bridge.labelling`. So the set does not depend on the number of workers or on
+interruptions. Scenes without any verified grasp are recorded but not written, and generation
+goes on past index ``N − 1`` until ``N`` scenes are written: the set is the first ``N`` labelled
+scenes in index order.
+
+Layout under ``DIR`` (what :class:`aegdn_core.datasets.JacquardDataset` reads):
+``<object>/<view>_<object>_RGB.png`` (640×480), ``_perfect_depth.tiff`` (float32 metres, LZW,
+noise-free, NaN where nothing was hit), ``_stereo_depth.tiff`` (the same plus Gaussian noise,
+rounded to 1 mm, −1 where invalid), ``_mask.png`` (255 on every object) and ``_grasps.txt``.
+``<object>`` is the scene's primary object, ``<view>`` the six-digit scene index. Every scene also
+has ``_ledger/<view>.json`` (objects, camera pose, intrinsics, candidate counts, which object each
+label grasps), written last, so a scene is complete exactly when its ledger entry exists; files are
+written under ``.partial-`` names and renamed into place. ``dataset_card.json`` sums it all up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from aegdn_core.datasets.jacquard import write_jacquard_grasps
+from aegdn_core.errors import DatasetError, InputError
+from aegdn_core.grasp import GraspRectangle
+from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
+from grasp_sim_bridge.config import RendererChoice, SimConfig
+from grasp_sim_bridge.floating_hand import FloatingHand, FloatingHandConfig, placed_objects
+from grasp_sim_bridge.labelling import LabelConfig, sample_candidates, select_for_verification, verify_candidates
+from grasp_sim_bridge.objects import ObjectSpec, Split, object_by_name, objects_for_split
+from grasp_sim_bridge.records import Frame
+from grasp_sim_bridge.world import SimWorld, observation_hand_pose
+
+__all__ = [
+    "CARD_NAME",
+    "GENERATOR_VERSION",
+    "LEDGER_DIR",
+    "GeneratorConfig",
+    "SceneGenerator",
+    "ScenePlan",
+    "build_card",
+    "generate_dataset",
+    "main",
+    "plan_scene",
+    "read_ledger",
+    "render_view",
+    "view_hand_pose",
+]
+
+_LOG = logging.getLogger(__name__)
+
+GENERATOR_VERSION = "1.0"
+CARD_NAME = "dataset_card.json"
+LEDGER_DIR = "_ledger"
+SETTINGS_NAME = "generator_settings.json"
+PARTIAL_PREFIX = ".partial-"
+VIEW_DIGITS = 6
+STEREO_DEPTH_STEP_M = 0.001
+"""Depth unit of the noisy depth map (a RealSense D435's default)."""
+STEREO_INVALID_M = -1.0
+"""Jacquard's marker of an invalid stereo depth pixel."""
+MASK_ON = 255
+TIFF_LZW = 5
+MAX_ATTEMPT_FACTOR = 3
+"""Generation gives up after this many times ``N`` scene indices without reaching ``N`` written scenes."""
+
+_PRIMARY_STREAM = 11
+_SCENE_STREAM = 12
+_LABEL_STREAM = 13
+_NOISE_STREAM = 14
+_QUIET_LOGGERS = ("grasp_sim_bridge.rendering", "grasp_sim_bridge.world", "grasp_sim_bridge.scene")
+
+
+def _default_label_config() -> LabelConfig:
+    return LabelConfig(centres_per_object=4, max_trials_per_scene=12)
+
+
+def _default_hand_config() -> FloatingHandConfig:
+    return FloatingHandConfig(approach_speed_m_s=0.15, lift_speed_m_s=0.2, solver_iterations=50)
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    """Everything that decides the content of a synthetic set (the output folder and workers do not).
+
+    Scenes: ``clutter_fraction`` of them hold ``clutter_objects`` (inclusive range) objects, the
+    others one. Views: the observation pose of ``SimConfig``, its camera moved by up to
+    ``camera_height_jitter_m`` along the optical axis, ``camera_offset_jitter_m`` sideways in x and
+    y, and turned by up to ``camera_yaw_jitter_deg`` about its axis, all uniform; lights and
+    colours randomised (``SimConfig.randomize_appearance``). The stereo depth's noise std is drawn
+    per scene from ``depth_noise_std_m``.
+    """
+
+    scenes: int
+    seed: int = 0
+    split: Split = "train"
+    clutter_fraction: float = 0.25
+    clutter_objects: tuple[int, int] = (2, 4)
+    camera_height_jitter_m: float = 0.05
+    camera_offset_jitter_m: float = 0.03
+    camera_yaw_jitter_deg: float = 20.0
+    depth_noise_std_m: tuple[float, float] = (0.0005, 0.002)
+    renderer: RendererChoice = "tiny"
+    label: LabelConfig = field(default_factory=_default_label_config)
+    hand: FloatingHandConfig = field(default_factory=_default_hand_config)
+
+    def __post_init__(self) -> None:
+        problems: list[str] = []
+        if self.scenes < 1:
+            problems.append("scenes must be >= 1")
+        if self.seed < 0:
+            problems.append("seed must be >= 0")
+        if self.split not in ("train", "test"):
+            problems.append("split must be 'train' or 'test'")
+        if not 0.0 <= self.clutter_fraction <= 1.0:
+            problems.append("clutter_fraction must lie in [0, 1]")
+        low, high = self.clutter_objects
+        if not 2 <= low <= high:
+            problems.append("clutter_objects must be a range (low, high) with 2 <= low <= high")
+        if min(self.camera_height_jitter_m, self.camera_offset_jitter_m, self.camera_yaw_jitter_deg) < 0.0:
+            problems.append("camera jitters must be >= 0")
+        if not 0.0 <= self.depth_noise_std_m[0] <= self.depth_noise_std_m[1]:
+            problems.append("depth_noise_std_m must be a range (low, high) with 0 <= low <= high")
+        if problems:
+            raise InputError("invalid GeneratorConfig: " + "; ".join(problems))
+
+    def sim_config(self) -> SimConfig:
+        """The world's settings: default physics, randomised appearance, no noise in the rendered depth."""
+        return SimConfig(renderer=self.renderer, randomize_appearance=True)
+
+    def content_settings(self) -> dict[str, Any]:
+        """The settings as JSON-ready values, without ``scenes`` (a resumed run may ask for more)."""
+        settings = asdict(self)
+        settings.pop("scenes")
+        settings["sim"] = asdict(self.sim_config())
+        settings["generator_version"] = GENERATOR_VERSION
+        return json.loads(json.dumps(settings))
+
+
+@dataclass(frozen=True)
+class ScenePlan:
+    """The random choices of one scene, made before any simulation.
+
+    ``objects``: catalogue names, the primary object first; ``camera_offset_m``: the camera's
+    displacement (x, y, z) in the base frame from the observation pose; ``camera_yaw_rad``: its
+    turn about the optical axis.
+    """
+
+    index: int
+    seed: int
+    objects: tuple[str, ...]
+    camera_offset_m: tuple[float, float, float]
+    camera_yaw_rad: float
+    depth_noise_std_m: float
+
+    @property
+    def view_id(self) -> str:
+        """The scene's six-digit view number in file names."""
+        return f"{self.index:0{VIEW_DIGITS}d}"
+
+    @property
+    def object_id(self) -> str:
+        """The folder (Jacquard object id) the scene is written to: its primary object."""
+        return self.objects[0]
+
+
+def _primary_object(pool: Sequence[ObjectSpec], seed: int, index: int) -> ObjectSpec:
+    # Every object once per pass, each pass in its own seeded order: even coverage at any size.
+    lap, position = divmod(index, len(pool))
+    order = np.random.default_rng([seed, _PRIMARY_STREAM, lap]).permutation(len(pool))
+    return pool[int(order[position])]
+
+
+def plan_scene(config: GeneratorConfig, index: int) -> ScenePlan:
+    """Scene ``index``'s objects, camera jitter and noise level; depends on nothing else."""
+    if index < 0:
+        raise InputError(f"scene index must be >= 0, got {index}")
+    pool = objects_for_split(config.split)
+    primary = _primary_object(pool, config.seed, index)
+    rng = np.random.default_rng([config.seed + index, _SCENE_STREAM])
+    names = [primary.name]
+    if rng.random() < config.clutter_fraction:
+        low, high = config.clutter_objects
+        count = int(rng.integers(low, high + 1))
+        others = [spec.name for spec in pool if spec.name != primary.name]
+        picks = rng.choice(len(others), size=min(count - 1, len(others)), replace=False)
+        names.extend(others[int(pick)] for pick in picks)
+    offset = (
+        float(rng.uniform(-config.camera_offset_jitter_m, config.camera_offset_jitter_m)),
+        float(rng.uniform(-config.camera_offset_jitter_m, config.camera_offset_jitter_m)),
+        float(rng.uniform(-config.camera_height_jitter_m, config.camera_height_jitter_m)),
+    )
+    yaw_rad = math.radians(float(rng.uniform(-config.camera_yaw_jitter_deg, config.camera_yaw_jitter_deg)))
+    noise_m = float(rng.uniform(*config.depth_noise_std_m))
+    return ScenePlan(index, config.seed + index, tuple(names), offset, yaw_rad, noise_m)
+
+
+def view_hand_pose(sim: SimConfig, plan: ScenePlan) -> NDArray[np.float64]:
+    """``T_base_hand`` that puts the camera at the plan's jittered observation pose."""
+    T_base_camera = observation_hand_pose(sim) @ T_HAND_CAMERA
+    turned = T_base_camera.copy()
+    turned[:3, :3] = T_base_camera[:3, :3] @ Rotation.from_euler("z", plan.camera_yaw_rad).as_matrix()
+    turned[:3, 3] += np.asarray(plan.camera_offset_m)
+    return turned @ np.linalg.inv(T_HAND_CAMERA)
+
+
+def render_view(world: SimWorld, plan: ScenePlan) -> tuple[Frame, tuple[int, ...], tuple[ObjectSpec, ...]]:
+    """Reset ``world`` to the plan's scene, move the camera to its view and render; ``(frame, bodies, specs)``."""
+    specs = tuple(object_by_name(name) for name in plan.objects)
+    scene = world.reset(seed=plan.seed, objects=specs)
+    motion = world.move_hand_to(view_hand_pose(world.config, plan))
+    if not motion.reached:
+        # The frame records the pose the hand did reach, so the labels stay consistent with it.
+        _LOG.warning("scene %d: view pose not reached (%s)", plan.index, motion.message)
+    return world.render(), scene.body_ids, specs
+
+
+def _stereo_depth(depth_m: NDArray[np.float32], plan: ScenePlan) -> NDArray[np.float32]:
+    rng = np.random.default_rng([plan.seed, _NOISE_STREAM])
+    noisy = depth_m.astype(np.float64) + rng.normal(0.0, plan.depth_noise_std_m, size=depth_m.shape)
+    noisy = np.round(noisy / STEREO_DEPTH_STEP_M) * STEREO_DEPTH_STEP_M
+    noisy[~np.isfinite(noisy) | (noisy <= 0.0)] = STEREO_INVALID_M
+    return noisy.astype(np.float32)
+
+
+def _file_stem(plan: ScenePlan) -> str:
+    return f"{plan.view_id}_{plan.object_id}"
+
+
+def _write_json_atomically(path: Path, content: dict[str, Any]) -> None:
+    partial = path.with_name(PARTIAL_PREFIX + path.name)
+    partial.write_text(json.dumps(content, indent=1) + "\n", encoding="utf-8")
+    os.replace(partial, path)
+
+
+def _write_image(path: Path, image: NDArray, params: Sequence[int] = ()) -> Path:
+    partial = path.with_name(PARTIAL_PREFIX + path.name)
+    if not cv2.imwrite(str(partial), image, list(params)):
+        raise DatasetError(f"cannot write {partial}")
+    return partial
+
+
+class SceneGenerator:
+    """Makes, labels and writes single scenes into ``out_dir``; one per worker process."""
+
+    def __init__(self, config: GeneratorConfig, out_dir: str | os.PathLike[str]) -> None:
+        self._config = config
+        self._sim = config.sim_config()
+        self._out = Path(out_dir)
+
+    def generate(self, index: int) -> dict[str, Any]:
+        """Scene ``index``: build, label, write its files and its ledger entry; returns that entry."""
+        started = time.perf_counter()
+        config = self._config
+        plan = plan_scene(config, index)
+        with SimWorld(self._sim) as world:
+            frame, body_ids, specs = render_view(world, plan)
+            label_rng = np.random.default_rng([plan.seed, _LABEL_STREAM])
+            sample = sample_candidates(frame, body_ids, world.table_id, config.label, label_rng)
+            chosen = select_for_verification(sample.candidates, config.label.max_trials_per_scene, label_rng)
+            with FloatingHand(self._sim, config.hand) as hand:
+                hand.load_scene(placed_objects(world.client, specs, body_ids))
+                results = verify_candidates(hand, frame, chosen, body_ids, config.label)
+            renderer = world.renderer_name
+        held = [result for result in results if result.trial.success]
+        pixels = {spec.name: int(np.sum(frame.segmentation == body)) for spec, body in zip(specs, body_ids, strict=True)}
+        entry: dict[str, Any] = {
+            "index": index,
+            "seed": plan.seed,
+            "written": bool(held),
+            "object_id": plan.object_id,
+            "view_id": plan.view_id,
+            "objects": list(plan.objects),
+            "object_pixels": pixels,
+            "camera_offset_m": list(plan.camera_offset_m),
+            "camera_yaw_rad": plan.camera_yaw_rad,
+            "depth_noise_std_m": plan.depth_noise_std_m,
+            "T_base_hand": np.asarray(frame.T_base_hand).tolist(),
+            "T_hand_camera": np.asarray(frame.T_hand_camera).tolist(),
+            "K": np.asarray(frame.K).tolist(),
+            "renderer": renderer,
+            "candidates_proposed": sample.proposed,
+            "candidates_geometric": len(sample.candidates),
+            "candidates_tried": len(results),
+            "candidates_verified": len(held),
+            "label_objects": [plan.objects[body_ids.index(result.candidate.body_id)] for result in held],
+            "label_openings_m": [result.candidate.opening_m for result in held],
+            "label_offsets_m": [result.candidate.grasp_offset_m for result in held],
+        }
+        if held:
+            self._write_scene(plan, frame, body_ids, [result.candidate.rectangle for result in held])
+        entry["seconds"] = time.perf_counter() - started
+        _write_json_atomically(self._out / LEDGER_DIR / f"{plan.view_id}.json", entry)
+        return entry
+
+    def _write_scene(
+        self, plan: ScenePlan, frame: Frame, body_ids: Sequence[int], rectangles: Sequence[GraspRectangle]
+    ) -> None:
+        folder = self._out / plan.object_id
+        folder.mkdir(parents=True, exist_ok=True)
+        stem = _file_stem(plan)
+        objects = np.isin(frame.segmentation, np.asarray(body_ids))
+        lzw = (cv2.IMWRITE_TIFF_COMPRESSION, TIFF_LZW)
+        partials = {
+            f"{stem}_RGB.png": _write_image(folder / f"{stem}_RGB.png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)),
+            f"{stem}_perfect_depth.tiff": _write_image(folder / f"{stem}_perfect_depth.tiff", frame.depth_m, lzw),
+            f"{stem}_stereo_depth.tiff": _write_image(
+                folder / f"{stem}_stereo_depth.tiff", _stereo_depth(frame.depth_m, plan), lzw
+            ),
+            f"{stem}_mask.png": _write_image(folder / f"{stem}_mask.png", objects.astype(np.uint8) * MASK_ON),
+        }
+        grasps_partial = folder / f"{PARTIAL_PREFIX}{stem}_grasps.txt"
+        write_jacquard_grasps(grasps_partial, rectangles)
+        for name, partial in partials.items():
+            os.replace(partial, folder / name)
+        # The grasp file last: the reader lists views by their grasp files.
+        os.replace(grasps_partial, folder / f"{stem}_grasps.txt")
+
+
+def read_ledger(out_dir: str | os.PathLike[str]) -> dict[int, dict[str, Any]]:
+    """Every complete scene's ledger entry under ``out_dir``, by scene index."""
+    ledger = Path(out_dir) / LEDGER_DIR
+    entries: dict[int, dict[str, Any]] = {}
+    if not ledger.is_dir():
+        return entries
+    for path in sorted(ledger.glob("[0-9]*.json")):
+        try:
+            entry = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as err:
+            raise DatasetError(f"cannot read ledger entry {path}: {err}") from err
+        entries[int(entry["index"])] = entry
+    return entries
+
+
+# ---- running many scenes -----------------------------------------------------------------------
+
+_WORKER: SceneGenerator | None = None
+
+
+def _init_worker(config: GeneratorConfig, out_dir: str, log_level: int) -> None:
+    global _WORKER
+    logging.basicConfig(level=log_level, format="%(asctime)s %(processName)s %(levelname)s %(name)s: %(message)s")
+    for name in _QUIET_LOGGERS:
+        logging.getLogger(name).setLevel(max(log_level, logging.WARNING))
+    _WORKER = SceneGenerator(config, out_dir)
+
+
+def _run_in_worker(index: int) -> dict[str, Any]:
+    if _WORKER is None:
+        raise InputError("worker used before its initialiser ran")
+    return _WORKER.generate(index)
+
+
+def _remove_partials(out_dir: Path) -> int:
+    removed = 0
+    for path in out_dir.rglob(f"{PARTIAL_PREFIX}*"):
+        path.unlink(missing_ok=True)
+        removed += 1
+    return removed
+
+
+def _prepare_output(config: GeneratorConfig, out_dir: Path, resume: bool) -> dict[int, dict[str, Any]]:
+    settings_path = out_dir / LEDGER_DIR / SETTINGS_NAME
+    settings = config.content_settings()
+    existing = read_ledger(out_dir)
+    if settings_path.is_file():
+        stored = json.loads(settings_path.read_text(encoding="utf-8"))
+        if not resume:
+            raise DatasetError(f"{out_dir} already holds a generated set; pass --resume to continue it")
+        if stored != settings:
+            changed = sorted(key for key in set(stored) | set(settings) if stored.get(key) != settings.get(key))
+            raise DatasetError(f"cannot resume {out_dir}: its settings differ in {changed}")
+    elif existing:
+        raise DatasetError(f"{out_dir} has ledger entries but no {SETTINGS_NAME}; refusing to mix sets")
+    (out_dir / LEDGER_DIR).mkdir(parents=True, exist_ok=True)
+    _write_json_atomically(settings_path, settings)
+    removed = _remove_partials(out_dir)
+    if removed:
+        _LOG.info("removed %d partial files of interrupted scenes", removed)
+    return existing
+
+
+def _pending_indices(done: dict[int, dict[str, Any]]) -> Iterator[int]:
+    index = 0
+    while True:
+        if index not in done:
+            yield index
+        index += 1
+
+
+def generate_dataset(
+    config: GeneratorConfig,
+    out_dir: str | os.PathLike[str],
+    workers: int = 1,
+    resume: bool = False,
+    progress: bool = True,
+    log_level: int = logging.WARNING,
+) -> dict[int, dict[str, Any]]:
+    """Generate until ``config.scenes`` scenes are written under ``out_dir``; returns the whole ledger.
+
+    ``workers <= 1`` runs in this process; otherwise that many spawned processes, each with its
+    own worlds. At most ``MAX_ATTEMPT_FACTOR · scenes`` indices are tried.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ledger = _prepare_output(config, out, resume)
+    written = sum(1 for entry in ledger.values() if entry["written"])
+    limit = MAX_ATTEMPT_FACTOR * config.scenes
+    indices = _pending_indices(ledger)
+    bar = tqdm(total=config.scenes, initial=min(written, config.scenes), unit="scene", disable=not progress,
+               desc=f"{config.split} scenes", dynamic_ncols=True)
+
+    def record(entry: dict[str, Any]) -> None:
+        nonlocal written
+        ledger[int(entry["index"])] = entry
+        if entry["written"]:
+            written += 1
+            bar.update(1)
+        bar.set_postfix(skipped=sum(1 for e in ledger.values() if not e["written"]), s_per_scene=f"{entry['seconds']:.2f}")
+
+    try:
+        if workers <= 1:
+            generator = SceneGenerator(config, out)
+            for name in _QUIET_LOGGERS:
+                logging.getLogger(name).setLevel(max(log_level, logging.WARNING))
+            while written < config.scenes:
+                index = next(indices)
+                if index >= limit:
+                    break
+                record(generator.generate(index))
+        else:
+            _run_pool(config, out, workers, log_level, indices, limit, lambda: written, record)
+    finally:
+        bar.close()
+    if written < config.scenes:
+        _LOG.warning("only %d of %d scenes got labels within %d scene indices", written, config.scenes, limit)
+    return ledger
+
+
+def _run_pool(
+    config: GeneratorConfig,
+    out: Path,
+    workers: int,
+    log_level: int,
+    indices: Iterator[int],
+    limit: int,
+    written: Any,
+    record: Any,
+) -> None:
+    context = multiprocessing.get_context("spawn")
+    window = 2 * workers
+    with context.Pool(workers, initializer=_init_worker, initargs=(config, str(out), log_level)) as pool:
+        in_flight: list[Any] = []
+        exhausted = False
+        while True:
+            while not exhausted and len(in_flight) < window and written() + len(in_flight) < config.scenes:
+                index = next(indices)
+                if index >= limit:
+                    exhausted = True
+                    break
+                in_flight.append(pool.apply_async(_run_in_worker, (index,)))
+            if not in_flight:
+                break
+            ready = [job for job in in_flight if job.ready()]
+            if not ready:
+                in_flight[0].wait(0.05)
+                continue
+            for job in ready:
+                in_flight.remove(job)
+                record(job.get())
+
+
+# ---- the card ----------------------------------------------------------------------------------
+
+
+def build_card(
+    config: GeneratorConfig,
+    ledger: dict[int, dict[str, Any]],
+    label_check: dict[str, Any] | None = None,
+    command: str | None = None,
+    wall_s: float | None = None,
+    workers: int | None = None,
+) -> dict[str, Any]:
+    """The dataset card: counts, the object split, the settings and the measured label correctness."""
+    written = [entry for _, entry in sorted(ledger.items()) if entry["written"]]
+    grasps = [entry["candidates_verified"] for entry in written]
+    seen = sorted({name for entry in written for name in entry["objects"]})
+    primary = sorted({entry["object_id"] for entry in written})
+    used_pool = sorted(spec.name for spec in objects_for_split(config.split))
+    other = "test" if config.split == "train" else "train"
+    never = sorted(spec.name for spec in objects_for_split(other))
+    if set(seen) & set(never):
+        raise DatasetError(f"objects of the {other} split appear in the {config.split} set: {set(seen) & set(never)}")
+    seconds = [entry["seconds"] for entry in ledger.values()]
+    tried = sum(entry["candidates_tried"] for entry in ledger.values())
+    verified = sum(entry["candidates_verified"] for entry in ledger.values())
+    return {
+        "name": f"AE-GDN synthetic grasps ({config.split} split)",
+        "format": "jacquard",
+        "split": config.split,
+        "generator_version": GENERATOR_VERSION,
+        "seed": config.seed,
+        "command": command,
+        "counts": {
+            "scenes": len(written),
+            "scenes_requested": config.scenes,
+            "scene_indices_tried": len(ledger),
+            "scenes_without_verified_grasp": len(ledger) - len(written),
+            "single_object_scenes": sum(1 for entry in written if len(entry["objects"]) == 1),
+            "clutter_scenes": sum(1 for entry in written if len(entry["objects"]) > 1),
+            "object_folders": len(primary),
+            "objects_seen": len(seen),
+            "grasps": int(sum(grasps)),
+            "grasps_per_scene_mean": float(np.mean(grasps)) if grasps else 0.0,
+            "grasps_per_scene_min": int(min(grasps)) if grasps else 0,
+            "grasps_per_scene_max": int(max(grasps)) if grasps else 0,
+            "candidates_proposed": sum(entry["candidates_proposed"] for entry in ledger.values()),
+            "candidates_geometric": sum(entry["candidates_geometric"] for entry in ledger.values()),
+            "candidates_tried": tried,
+            "candidates_verified": verified,
+            "verified_fraction_of_tried": verified / tried if tried else 0.0,
+        },
+        "object_split": {
+            "split": config.split,
+            "rule": "objects.py: random_urdfs folder index % 10 == 0 and the household-like named objects are test",
+            "objects_in_split": len(used_pool),
+            "objects_used": seen,
+            "held_out_split": other,
+            "held_out_objects_never_used": never,
+        },
+        "object_id": (
+            "folder name = the scene's primary object; clutter scenes also show other objects of the same "
+            "split, listed per scene in _ledger/<view>.json ('objects', 'label_objects')"
+        ),
+        "labels": {
+            "method": "geometric candidates on the depth view, each executed with a free-floating Panda hand "
+            "(descend, close with 40 N per finger, lift, hold); only held grasps are kept",
+            "opening_px": "verified opening_m * fx / z, z = median depth within 5 px of the centre",
+            "jaw_px": "opening_px / 2",
+            "grasp_depth_below_surface_m": config.label.grasp_depth_below_surface_m,
+        },
+        "files": {
+            "rgb": "<object>/<view>_<object>_RGB.png, 640x480 uint8",
+            "perfect_depth": "_perfect_depth.tiff, float32 metres, LZW, noise-free, NaN = no hit",
+            "stereo_depth": f"_stereo_depth.tiff, float32 metres, LZW, + Gaussian noise (std per scene in "
+            f"{list(config.depth_noise_std_m)} m), rounded to {STEREO_DEPTH_STEP_M} m, -1 = invalid",
+            "mask": "_mask.png, 255 on every object pixel",
+            "grasps": "_grasps.txt, x;y;theta_deg;opening_px;jaw_px, theta clockwise on screen (Jacquard)",
+        },
+        "settings": config.content_settings(),
+        "timing": {
+            "seconds_per_scene_mean": float(np.mean(seconds)) if seconds else None,
+            "wall_seconds_last_run": wall_s,
+            "workers_last_run": workers,
+        },
+        "label_check": label_check,
+    }
+
+
+def write_card(out_dir: str | os.PathLike[str], card: dict[str, Any]) -> Path:
+    """Write ``dataset_card.json`` into ``out_dir`` atomically; returns its path."""
+    path = Path(out_dir) / CARD_NAME
+    _write_json_atomically(path, card)
+    return path
+
+
+# ---- command line ------------------------------------------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m grasp_sim_bridge.dataset_gen",
+        description="Generate the synthetic grasp set (Jacquard layout) with physics-verified labels.",
+    )
+    parser.add_argument("--out", required=True, help="output folder (created)")
+    parser.add_argument("--scenes", type=int, required=True, help="number of labelled scenes to write")
+    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)), help="worker processes")
+    parser.add_argument("--seed", type=int, default=0, help="scene i uses seed SEED + i")
+    parser.add_argument("--split", choices=("train", "test"), default="train", help="object split to draw from")
+    parser.add_argument("--resume", action="store_true", help="continue a set in OUT (same settings)")
+    parser.add_argument("--renderer", choices=("tiny", "egl", "auto"), default="tiny")
+    parser.add_argument("--trials-per-scene", type=int, default=None, help="floating-hand trials per scene")
+    parser.add_argument("--clutter-fraction", type=float, default=None, help="fraction of scenes with 2-4 objects")
+    parser.add_argument("--check-labels", type=int, default=50, help="labels to re-run with the full arm (0: none)")
+    parser.add_argument("--check-only", action="store_true", help="only run the full-arm label check on OUT")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--log-level", default="INFO")
+    return parser
+
+
+def _config_from_args(args: argparse.Namespace) -> GeneratorConfig:
+    config = GeneratorConfig(scenes=args.scenes, seed=args.seed, split=args.split, renderer=args.renderer)
+    if args.trials_per_scene is not None:
+        config = replace(config, label=replace(config.label, max_trials_per_scene=args.trials_per_scene))
+    if args.clutter_fraction is not None:
+        config = replace(config, clutter_fraction=args.clutter_fraction)
+    return config
+
+
+def _check_settings(config: GeneratorConfig, out_dir: Path) -> None:
+    path = out_dir / LEDGER_DIR / SETTINGS_NAME
+    if not path.is_file():
+        raise DatasetError(f"no generated set under {out_dir} (no {LEDGER_DIR}/{SETTINGS_NAME})")
+    stored = json.loads(path.read_text(encoding="utf-8"))
+    if stored != config.content_settings():
+        raise DatasetError(f"the settings given differ from those {out_dir} was generated with")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point; returns the exit status."""
+    # label_check builds scenes with this module's planner, so it is imported here, not above.
+    from grasp_sim_bridge.label_check import check_labels
+
+    args = _parser().parse_args(argv)
+    log_level = getattr(logging, str(args.log_level).upper(), logging.INFO)
+    logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    command = " ".join(["python -m grasp_sim_bridge.dataset_gen", *(argv if argv is not None else sys.argv[1:])])
+    out = Path(args.out)
+    try:
+        config = _config_from_args(args)
+        if args.check_only:
+            _check_settings(config, out)
+            ledger = read_ledger(out)
+            card_path = out / CARD_NAME
+            card = json.loads(card_path.read_text(encoding="utf-8")) if card_path.is_file() else None
+        else:
+            started = time.perf_counter()
+            ledger = generate_dataset(config, out, args.workers, args.resume, not args.no_progress, log_level)
+            wall_s = time.perf_counter() - started
+            card = build_card(config, ledger, None, command, wall_s, args.workers)
+            write_card(out, card)
+            _LOG.info("%d scenes in %.0f s with %d workers", card["counts"]["scenes"], wall_s, args.workers)
+        if card is None:
+            card = build_card(config, ledger, None, command)
+        if args.check_labels > 0:
+            card["label_check"] = check_labels(config, str(out), ledger, args.check_labels, args.workers)
+            _LOG.info(
+                "full-arm label check: %d of %d held",
+                card["label_check"]["held"],
+                card["label_check"]["labels_tried"],
+            )
+        path = write_card(out, card)
+    except (InputError, DatasetError) as err:
+        _LOG.error("%s", err)
+        return 2
+    except KeyboardInterrupt:
+        _LOG.warning("interrupted; run again with --resume to finish")
+        return 130
+    _LOG.info("wrote %s", path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

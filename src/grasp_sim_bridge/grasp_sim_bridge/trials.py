@@ -1,0 +1,479 @@
+"""The main job: simulated grasp trials over held-out objects, with bridge, detector and executor as processes.
+
+  ros2 run grasp_sim_bridge trials [--trials N] [--seed S] [--scene {single,clutter}] [--weights W] [--json]
+
+Starts ``bridge``, ``detector`` and ``executor`` through ``ros2 run`` in a ROS domain of their own (the
+same environment otherwise; loopback-only discovery is required), waits for their services and topics,
+then runs each trial: reset the scene (seed ``S + i``, the test split, one object or ``--objects`` in
+clutter), ask the executor to pick (``~/pick``), record what it reports. Prints the per-object table and
+the success rate (``--json``: the last line is one JSON object). Ctrl-C, SIGTERM or any failure stops
+every child (SIGINT, then SIGTERM, then SIGKILL) and runs ``fastdds shm clean``; children also get
+SIGTERM should this process die first. Each child's output goes to a log file named in the report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import logging
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType, TracebackType
+from typing import IO, Any
+
+import rclpy
+from rclpy.client import Client
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
+
+from aegdn_core.camera import xyz_quat_from_matrix
+from aegdn_interfaces.msg import PickAttempt
+from aegdn_interfaces.srv import PickObjects, ResetScene
+from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
+from grasp_sim_bridge.report import SCENES, PickRecord, Scene, TrialRecord, format_report, summarize, summary_json
+
+__all__ = [
+    "REQUIRED_DISCOVERY_RANGE",
+    "ChildProcesses",
+    "StartupError",
+    "TrialOptions",
+    "TrialRunner",
+    "main",
+    "node_commands",
+    "parse_args",
+    "pick_record",
+]
+
+_LOG = logging.getLogger("trials")
+
+REQUIRED_DISCOVERY_RANGE = "LOCALHOST"
+BASE_FRAME = "base_link"
+RESET_SERVICE = "/reset_scene"
+PICK_SERVICE = "/executor/pick"
+GRASPS_TOPIC = "/grasps"
+RESET_TIMEOUT_S = 60.0
+STOP_GRACE_S = 10.0
+TERM_GRACE_S = 5.0
+SHM_CLEAN_TIMEOUT_S = 30.0
+POLL_PERIOD_S = 0.25
+LOG_TAIL_LINES = 15
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_INTERRUPTED = 130
+_DOMAIN_BASE = 30
+_DOMAIN_SPAN = 70
+"""Own domains come from 30–99: inside the range whose ports never clash with Linux ephemeral ports."""
+_PARAM_PATTERN = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*:=.*")
+_PR_SET_PDEATHSIG = 1
+
+
+class StartupError(RuntimeError):
+    """A child process could not be started or did not come up; the message names it and why."""
+
+
+@dataclass(frozen=True)
+class TrialOptions:
+    """What to run: counts, scene, weights and the parameters passed through to each node."""
+
+    trials: int = 10
+    seed: int = 0
+    scene: Scene = "single"
+    objects: int = 4
+    max_picks: int = 0
+    split: str = "test"
+    weights: str = ""
+    min_quality: float | None = None
+    bridge_params: tuple[str, ...] = ()
+    detector_params: tuple[str, ...] = ()
+    executor_params: tuple[str, ...] = ()
+    trial_timeout_s: float = 120.0
+    startup_timeout_s: float = 120.0
+    domain_id: int = -1
+    log_dir: str = ""
+    json: bool = False
+    progress: bool = True
+
+    @property
+    def objects_per_scene(self) -> int:
+        """1 for single-object trials, ``objects`` in clutter."""
+        return 1 if self.scene == "single" else self.objects
+
+    @property
+    def picks_per_scene(self) -> int:
+        """The executor's pick limit per trial: 1, or ``max_picks`` (default twice the objects) in clutter."""
+        if self.scene == "single":
+            return 1
+        return self.max_picks if self.max_picks > 0 else 2 * self.objects
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _ros_param(text: str) -> str:
+    if not _PARAM_PATTERN.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"expected NAME:=VALUE, got {text!r}")
+    return text
+
+
+def parse_args(argv: Sequence[str] | None = None) -> TrialOptions:
+    """Options from the command line; argparse exits with a message on a bad one."""
+    parser = argparse.ArgumentParser(
+        prog="ros2 run grasp_sim_bridge trials",
+        description="Simulated grasp trials: bridge, detector and executor as separate ROS 2 processes.",
+    )
+    parser.add_argument("--trials", type=_positive_int, default=10, help="number of trials (scenes), default 10")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first scene; trial i uses seed + i")
+    parser.add_argument("--scene", choices=SCENES, default="single", help="one object per scene, or clutter")
+    parser.add_argument("--objects", type=_positive_int, default=4, help="objects per clutter scene (default 4)")
+    parser.add_argument("--max-picks", type=int, default=0, help="picks per clutter scene (default 2 x objects)")
+    parser.add_argument("--split", choices=("test", "train"), default="test", help="object split (default test)")
+    parser.add_argument("--weights", default="", help="detector checkpoint (default: the shipped weights)")
+    parser.add_argument(
+        "--min-quality", type=float, default=None, help="detector quality_threshold and executor min_quality"
+    )
+    parser.add_argument("--bridge-param", action="append", type=_ros_param, default=[], metavar="NAME:=VALUE")
+    parser.add_argument("--detector-param", action="append", type=_ros_param, default=[], metavar="NAME:=VALUE")
+    parser.add_argument("--executor-param", action="append", type=_ros_param, default=[], metavar="NAME:=VALUE")
+    parser.add_argument("--trial-timeout", type=float, default=120.0, help="seconds one trial may take (120)")
+    parser.add_argument("--startup-timeout", type=float, default=120.0, help="seconds for the nodes to come up")
+    parser.add_argument("--domain-id", type=int, default=-1, help="ROS domain of the run (default: one of its own)")
+    parser.add_argument("--log-dir", default="", help="folder for the nodes' output (default: a new temp folder)")
+    parser.add_argument("--json", action="store_true", help="end with one line of JSON (trials, successes, ...)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    return TrialOptions(
+        trials=args.trials,
+        seed=args.seed,
+        scene=args.scene,
+        objects=args.objects,
+        max_picks=args.max_picks,
+        split=args.split,
+        weights=args.weights,
+        min_quality=args.min_quality,
+        bridge_params=tuple(args.bridge_param),
+        detector_params=tuple(args.detector_param),
+        executor_params=tuple(args.executor_param),
+        trial_timeout_s=args.trial_timeout,
+        startup_timeout_s=args.startup_timeout,
+        domain_id=args.domain_id,
+        log_dir=args.log_dir,
+        json=args.json,
+        progress=not args.no_progress,
+    )
+
+
+def _params(*assignments: str) -> list[str]:
+    return [item for assignment in assignments for item in ("-p", assignment)]
+
+
+def node_commands(options: TrialOptions) -> dict[str, list[str]]:
+    """The ``ros2 run`` command of each node, by name, with the parameters that wire them together."""
+    hand_camera = "[" + ", ".join(repr(float(v)) for v in xyz_quat_from_matrix(T_HAND_CAMERA)) + "]"
+    detector = ["use_sim_time:=true", f"hand_camera_transform:={hand_camera}", f"base_frame:={BASE_FRAME}"]
+    executor = ["use_sim_time:=true", f"mode:={'single' if options.scene == 'single' else 'multi'}"]
+    executor.append(f"base_frame:={BASE_FRAME}")
+    if options.weights:
+        detector.append(f"weights:={options.weights}")
+    if options.min_quality is not None:
+        detector.append(f"quality_threshold:={options.min_quality!r}")
+        executor.append(f"min_quality:={options.min_quality!r}")
+    detector.extend(options.detector_params)
+    executor.extend(options.executor_params)
+    bridge = ["object_count:=0", f"base_frame:={BASE_FRAME}", *options.bridge_params]
+    return {
+        "bridge": ["ros2", "run", "grasp_sim_bridge", "bridge", "--ros-args", *_params(*bridge)],
+        "detector": ["ros2", "run", "aegdn_ros", "detector", "--ros-args", *_params(*detector)],
+        "executor": ["ros2", "run", "aegdn_ros", "executor", "--ros-args", *_params(*executor)],
+    }
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the trial runner dies, so no node outlives it."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class _Child:
+    name: str
+    process: subprocess.Popen[bytes]
+    log_path: Path
+    log: IO[bytes]
+
+
+@dataclass
+class ChildProcesses:
+    """The nodes this run started; a context manager that always stops them and cleans shared memory."""
+
+    env: dict[str, str]
+    log_dir: Path
+    children: list[_Child] = field(default_factory=list)
+
+    def __enter__(self) -> ChildProcesses:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
+
+    def start(self, name: str, command: list[str]) -> None:
+        """Start ``command`` with its output in ``<log_dir>/<name>.log``."""
+        log_path = self.log_dir / f"{name}.log"
+        log = log_path.open("wb")
+        preexec = _die_with_parent if sys.platform.startswith("linux") else None
+        try:
+            # preexec_fn is safe here: children start before this process starts any thread.
+            process = subprocess.Popen(
+                command, stdout=log, stderr=subprocess.STDOUT, env=self.env, preexec_fn=preexec
+            )
+        except OSError as err:
+            log.close()
+            raise StartupError(f"cannot start {name} ({' '.join(command)}): {err}") from err
+        self.children.append(_Child(name, process, log_path, log))
+        _LOG.info("started %s (pid %d), output in %s", name, process.pid, log_path)
+
+    def check(self) -> None:
+        """Raise :class:`StartupError` naming the first child that has exited, with its last lines."""
+        for child in self.children:
+            status = child.process.poll()
+            if status is not None:
+                raise StartupError(f"{child.name} exited with status {status}:\n{self.tail(child.name)}")
+
+    def tail(self, name: str, lines: int = LOG_TAIL_LINES) -> str:
+        """The last lines a child wrote."""
+        for child in self.children:
+            if child.name == name:
+                child.log.flush()
+                text = child.log_path.read_text(errors="replace").splitlines()
+                return "\n".join(f"  {name}| {line}" for line in text[-lines:])
+        return ""
+
+    def stop(self) -> None:
+        """SIGINT every child, SIGTERM what is left after a grace period, then SIGKILL; clean shared memory."""
+        alive = [c for c in self.children if c.process.poll() is None]
+        for stage_signal, grace_s in ((signal.SIGINT, STOP_GRACE_S), (signal.SIGTERM, TERM_GRACE_S)):
+            for child in alive:
+                child.process.send_signal(stage_signal)
+            deadline = time.monotonic() + grace_s
+            for child in alive:
+                try:
+                    child.process.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    _LOG.warning("%s did not stop on %s", child.name, signal.Signals(stage_signal).name)
+            alive = [c for c in alive if c.process.poll() is None]
+        for child in alive:
+            child.process.kill()
+            child.process.wait()
+        for child in self.children:
+            child.log.close()
+        self.children.clear()
+        clean_shared_memory(self.env)
+
+
+def clean_shared_memory(env: dict[str, str]) -> None:
+    """``fastdds shm clean``: remove the Fast DDS segments that dead processes left in /dev/shm."""
+    fastdds = shutil.which("fastdds", path=env.get("PATH"))
+    if fastdds is None:
+        _LOG.warning("fastdds not found on PATH: shared-memory segments of killed nodes may remain")
+        return
+    subprocess.run([fastdds, "shm", "clean"], check=False, capture_output=True, timeout=SHM_CLEAN_TIMEOUT_S, env=env)
+
+
+def pick_record(attempt: PickAttempt) -> PickRecord:
+    """The report's record of one attempt the executor returned."""
+    return PickRecord(
+        executed=bool(attempt.executed),
+        success=bool(attempt.outcome_available and attempt.outcome.success),
+        detected=attempt.candidates > 0,
+        stage=str(attempt.stage),
+        message=str(attempt.message),
+        object_name=str(attempt.outcome.object_name),
+        target_name=str(attempt.outcome.target_name),
+        duration_s=float(attempt.duration_s),
+    )
+
+
+class TrialRunner(Node):
+    """Resets scenes and asks the executor to pick; its calls wait on futures answered by a spin thread."""
+
+    def __init__(self, options: TrialOptions, children: ChildProcesses, context: Context) -> None:
+        super().__init__("trials", context=context)
+        self._options = options
+        self._children = children
+        self._reset: Client = self.create_client(ResetScene, RESET_SERVICE)
+        self._pick: Client = self.create_client(PickObjects, PICK_SERVICE)
+
+    def wait_until_ready(self) -> None:
+        """Wait for the bridge's and executor's services and the detector's grasps topic (or a child's death)."""
+        deadline = time.monotonic() + self._options.startup_timeout_s
+        waits = (
+            (f"service {RESET_SERVICE}", lambda: self._reset.service_is_ready()),
+            (f"service {PICK_SERVICE}", lambda: self._pick.service_is_ready()),
+            (f"publisher on {GRASPS_TOPIC}", lambda: self.count_publishers(GRASPS_TOPIC) > 0),
+        )
+        for what, ready in waits:
+            while not ready():
+                self._children.check()
+                if time.monotonic() > deadline:
+                    raise StartupError(f"no {what} within {self._options.startup_timeout_s:.0f} s")
+                time.sleep(POLL_PERIOD_S)
+
+    def _call(self, client: Client, request: Any, timeout_s: float) -> Any:
+        done = threading.Event()
+        future = client.call_async(request)
+        future.add_done_callback(lambda _: done.set())
+        deadline = time.monotonic() + timeout_s
+        while not done.wait(POLL_PERIOD_S):
+            self._children.check()
+            if time.monotonic() > deadline:
+                client.remove_pending_request(future)
+                return None
+        return future.result()
+
+    def run_trial(self, index: int) -> TrialRecord:
+        """Reset the scene of trial ``index`` and let the executor pick in it."""
+        options = self._options
+        seed = options.seed + index
+        started = time.monotonic()
+        request = ResetScene.Request(seed=seed, object_count=options.objects_per_scene, split=options.split)
+        reset = self._call(self._reset, request, RESET_TIMEOUT_S)
+
+        def failed(objects: tuple[str, ...], error: str) -> TrialRecord:
+            _LOG.warning("trial %d (seed %d): %s", index, seed, error)
+            return TrialRecord(index, seed, options.scene, objects, (), time.monotonic() - started, error)
+
+        if reset is None or not reset.success:
+            return failed((), f"scene not reset: {'no answer' if reset is None else reset.message}")
+        objects = tuple(str(name) for name in reset.object_names)
+        pick_request = PickObjects.Request(max_picks=options.picks_per_scene)
+        response = self._call(self._pick, pick_request, options.trial_timeout_s)
+        if response is None:
+            return failed(objects, f"the executor did not answer within {options.trial_timeout_s:.0f} s")
+        picks = tuple(pick_record(attempt) for attempt in response.attempts)
+        if not picks:
+            return failed(objects, f"the executor reported no attempt: {response.message}")
+        _LOG.info("trial %d (seed %d, %s): %s", index, seed, ", ".join(objects), response.message)
+        return TrialRecord(index, seed, options.scene, objects, picks, time.monotonic() - started)
+
+
+def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+
+def _child_env(options: TrialOptions, log_dir: Path) -> tuple[dict[str, str], int]:
+    domain_id = options.domain_id if options.domain_id >= 0 else _DOMAIN_BASE + os.getpid() % _DOMAIN_SPAN
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = REQUIRED_DISCOVERY_RANGE
+    env.setdefault("ROS_LOG_DIR", str(log_dir / "ros"))
+    env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
+    env["PYTHONUNBUFFERED"] = "1"
+    return env, domain_id
+
+
+def _write(line: str) -> None:
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+@dataclass
+class _Progress:
+    """What the run got done, kept when it is interrupted."""
+
+    trials: list[TrialRecord] = field(default_factory=list)
+    startup_s: float = 0.0
+
+
+def _run(options: TrialOptions, children: ChildProcesses, domain_id: int, progress: _Progress) -> None:
+    started = time.monotonic()
+    for name, command in node_commands(options).items():
+        children.start(name, command)
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+    executor = SingleThreadedExecutor(context=context)
+    runner = TrialRunner(options, children, context)
+    executor.add_node(runner)
+    spinner = threading.Thread(target=executor.spin, name="spin", daemon=True)
+    spinner.start()
+    try:
+        runner.wait_until_ready()
+        progress.startup_s = time.monotonic() - started
+        _LOG.info("nodes ready after %.1f s", progress.startup_s)
+        bar = tqdm(total=options.trials, unit="trial", file=sys.stderr, disable=not options.progress)
+        with bar, logging_redirect_tqdm():
+            for index in range(options.trials):
+                progress.trials.append(runner.run_trial(index))
+                held = sum(pick.success for trial in progress.trials for pick in trial.picks)
+                bar.set_postfix(held=held, refresh=False)
+                bar.update()
+    finally:
+        executor.shutdown()
+        runner.destroy_node()
+        rclpy.try_shutdown(context=context)
+        spinner.join(timeout=STOP_GRACE_S)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the trials and print the table; exit status 0 when every trial ran, 1 on a failure, 130 on Ctrl-C."""
+    options = parse_args(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="[trials] %(message)s", stream=sys.stderr)
+    if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != REQUIRED_DISCOVERY_RANGE:
+        _LOG.error("refusing to run: ROS_AUTOMATIC_DISCOVERY_RANGE must be LOCALHOST (source scripts/env.sh)")
+        return EXIT_FAILED
+    log_dir = Path(options.log_dir) if options.log_dir else Path(tempfile.mkdtemp(prefix="aegdn-trials-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    env, domain_id = _child_env(options, log_dir)
+    _LOG.info(
+        "%d %s trial(s), seed %d, %s split, weights %s, ROS domain %d, logs in %s",
+        options.trials, options.scene, options.seed, options.split, options.weights or "(shipped)", domain_id, log_dir,
+    )  # fmt: skip
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    wall_started = time.monotonic()
+    status = EXIT_OK
+    progress = _Progress()
+    children = ChildProcesses(env, log_dir)
+    try:
+        _run(options, children, domain_id, progress)
+    except StartupError as err:
+        _LOG.error("%s", err)
+        status = EXIT_FAILED
+    except KeyboardInterrupt:
+        _LOG.warning("interrupted: every node was stopped")
+        status = EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        children.stop()
+    summary = summarize(progress.trials, options.scene)
+    _write(format_report(summary))
+    _write(f"nodes up in {progress.startup_s:.1f} s; node output in {log_dir}")
+    if options.json:
+        extra = {
+            "seed": options.seed,
+            "split": options.split,
+            "weights": options.weights,
+            "startup_s": progress.startup_s,
+            "wall_s": time.monotonic() - wall_started,
+            "completed": status == EXIT_OK,
+        }
+        _write(json.dumps(summary_json(summary, **extra)))
+    return status

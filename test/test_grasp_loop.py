@@ -1,0 +1,213 @@
+"""The main job end to end: ``ros2 run grasp_sim_bridge trials`` with bridge, detector and executor processes.
+
+Until trained weights exist the loop runs with a seeded random-init checkpoint, so these tests assert the
+mechanics (frames flow, a grasp is detected, the arm moves, an outcome is reported), not the success rate.
+The checkpoint's width head is set to a constant (0.15, i.e. about 4 cm at the table), because a random
+width head predicts openings wider than the gripper and every grasp would then be rightly refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from aegdn_core.camera import matrix_from_xyz_quat
+from aegdn_core.checkpoint import save_checkpoint
+from aegdn_core.model import ModelConfig, build_model
+from aegdn_ros.executor import EXECUTOR_PARAMETERS
+from aegdn_ros.pick_planning import FRANKA_TOOL_OFFSET_M
+from grasp_sim_bridge.config import SimConfig
+from grasp_sim_bridge.frames import FINGERTIP_CENTRE_IN_HAND_M
+from grasp_sim_bridge.trials import ChildProcesses, StartupError, node_commands, parse_args
+from grasp_sim_bridge.world import observation_hand_pose
+
+TRIALS_TIMEOUT_S = 240.0
+CONSTANT_WIDTH = 0.15
+ACCEPT_EVERY_PEAK = "-1000"
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("weights") / "random_init.safetensors"
+    torch.manual_seed(0)
+    model = build_model(ModelConfig())
+    with torch.no_grad():
+        model.width_head.weight.zero_()
+        model.width_head.bias.fill_(CONSTANT_WIDTH)
+    save_checkpoint(path, model, ModelConfig())
+    return path
+
+
+def _trials_command(weights: Path, log_dir: Path, trials: int) -> list[str]:
+    return [
+        "ros2", "run", "grasp_sim_bridge", "trials", "--trials", str(trials), "--json", "--no-progress",
+        "--weights", str(weights), "--min-quality", ACCEPT_EVERY_PEAK, "--log-dir", str(log_dir),
+    ]  # fmt: skip
+
+
+def _started_pids(stderr: str) -> list[int]:
+    return [int(pid) for pid in re.findall(r"started \w+ \(pid (\d+)\)", stderr)]
+
+
+def _is_running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.slow
+def test_two_trials_detect_grasps_move_the_arm_and_report_outcomes(random_weights: Path, tmp_path: Path) -> None:
+    started = time.monotonic()
+    result = subprocess.run(
+        _trials_command(random_weights, tmp_path, 2),
+        capture_output=True, text=True, timeout=TRIALS_TIMEOUT_S, check=False,
+    )  # fmt: skip
+    wall_s = time.monotonic() - started
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["trials"] == 2
+    assert summary["completed"] is True
+    assert summary["errors"] == 0
+    assert summary["attempts"] == 2
+    assert summary["detections"] >= 1, "no grasp was detected"
+    assert summary["picks_attempted"] >= 1, "the arm never moved towards a grasp"
+    assert 0.0 <= summary["success_rate"] <= 1.0
+    assert sum(row["attempts"] for row in summary["objects"].values()) == 2
+    assert "success rate" in result.stdout
+    executor_log = (tmp_path / "executor.log").read_text()
+    assert "picking with grasp" in executor_log
+    assert re.search(r"pick ran \((held|not held)", executor_log), "no outcome was reported"
+    pids = _started_pids(result.stderr)
+    assert len(pids) == 3
+    assert not [pid for pid in pids if _is_running(pid)], "a node outlived the run"
+    assert wall_s < TRIALS_TIMEOUT_S
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_every_node_and_prints_what_was_done(random_weights: Path, tmp_path: Path) -> None:
+    process = subprocess.Popen(
+        _trials_command(random_weights, tmp_path, 50), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        deadline = time.monotonic() + TRIALS_TIMEOUT_S
+        stderr_lines: list[str] = []
+        assert process.stderr is not None
+        for line in process.stderr:
+            stderr_lines.append(line)
+            if "nodes ready" in line or time.monotonic() > deadline:
+                break
+        assert any("nodes ready" in line for line in stderr_lines), "".join(stderr_lines)
+        process.send_signal(signal.SIGINT)
+        stdout, rest = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 130
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["completed"] is False
+    pids = _started_pids("".join(stderr_lines) + rest)
+    assert len(pids) == 3
+    assert not [pid for pid in pids if _is_running(pid)], "a node outlived Ctrl-C"
+
+
+def test_the_executor_observes_from_the_simulator_observation_pose_by_default() -> None:
+    defaults = {parameter.name: parameter.default for parameter in EXECUTOR_PARAMETERS}
+    T = matrix_from_xyz_quat(defaults["observation_pose"])
+    np.testing.assert_allclose(T, observation_hand_pose(SimConfig()), atol=1e-12)
+
+
+def test_the_executor_tool_offset_is_the_simulated_hand_fingertip_distance() -> None:
+    assert FRANKA_TOOL_OFFSET_M == FINGERTIP_CENTRE_IN_HAND_M
+
+
+def test_the_detector_is_given_the_simulator_camera_mount_and_the_weights() -> None:
+    commands = node_commands(parse_args(["--weights", "/w.safetensors", "--min-quality", "0.5"]))
+    detector = " ".join(commands["detector"])
+    assert "hand_camera_transform:=[0.065, 0.0, 0.04, 0.0, 0.0, 0.707106781186547" in detector
+    assert "weights:=/w.safetensors" in detector
+    assert "quality_threshold:=0.5" in detector
+    assert "use_sim_time:=true" in detector
+    assert "min_quality:=0.5" in " ".join(commands["executor"])
+
+
+def test_without_weights_the_detector_uses_its_own_default() -> None:
+    assert not any("weights:=" in item for item in node_commands(parse_args([]))["detector"])
+
+
+def test_clutter_runs_the_executor_in_multi_object_mode_with_twice_the_objects_as_pick_limit() -> None:
+    options = parse_args(["--scene", "clutter", "--objects", "3"])
+    assert "mode:=multi" in node_commands(options)["executor"]
+    assert options.objects_per_scene == 3
+    assert options.picks_per_scene == 6
+    single = parse_args([])
+    assert (single.trials, single.objects_per_scene, single.picks_per_scene) == (10, 1, 1)
+
+
+def test_extra_node_parameters_are_passed_through() -> None:
+    options = parse_args(["--detector-param", "max_grasps:=10", "--bridge-param", "frame_rate:=2.0"])
+    commands = node_commands(options)
+    assert commands["detector"][-2:] == ["-p", "max_grasps:=10"]
+    assert commands["bridge"][-2:] == ["-p", "frame_rate:=2.0"]
+
+
+def test_a_parameter_without_the_ros_assignment_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        parse_args(["--detector-param", "max_grasps=10"])
+    assert "expected NAME:=VALUE" in capsys.readouterr().err
+
+
+def test_zero_trials_are_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        parse_args(["--trials", "0"])
+    assert "must be >= 1" in capsys.readouterr().err
+
+
+def test_a_child_that_exits_is_reported_with_its_last_lines(tmp_path: Path) -> None:
+    children = ChildProcesses(dict(os.environ), tmp_path)
+    try:
+        children.start("fails", ["python3", "-c", "import sys; print('bad weights'); sys.exit(3)"])
+        children.children[0].process.wait(timeout=10.0)
+        with pytest.raises(StartupError, match=r"fails exited with status 3:\n  fails\| bad weights"):
+            children.check()
+    finally:
+        children.stop()
+
+
+def test_a_command_that_cannot_start_is_a_startup_error(tmp_path: Path) -> None:
+    children = ChildProcesses(dict(os.environ), tmp_path)
+    with pytest.raises(StartupError, match="cannot start ghost"):
+        children.start("ghost", [str(tmp_path / "no_such_program")])
+    children.stop()
+
+
+def test_stop_escalates_to_sigkill_for_a_child_that_ignores_sigint_and_sigterm(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("grasp_sim_bridge.trials.STOP_GRACE_S", 0.5)
+    monkeypatch.setattr("grasp_sim_bridge.trials.TERM_GRACE_S", 0.5)
+    children = ChildProcesses(dict(os.environ), tmp_path)
+    stubborn = (
+        "import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+        "signal.signal(signal.SIGTERM, signal.SIG_IGN); print('up', flush=True); time.sleep(60)"
+    )
+    children.start("stubborn", ["python3", "-c", stubborn])
+    process = children.children[0].process
+    deadline = time.monotonic() + 10.0
+    while "up" not in (tmp_path / "stubborn.log").read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    started = time.monotonic()
+    children.stop()
+    assert process.returncode == -signal.SIGKILL
+    assert time.monotonic() - started < 5.0
