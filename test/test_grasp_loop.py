@@ -27,7 +27,7 @@ from aegdn_ros.executor import EXECUTOR_PARAMETERS
 from aegdn_ros.pick_planning import FRANKA_TOOL_OFFSET_M
 from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.frames import FINGERTIP_CENTRE_IN_HAND_M
-from grasp_sim_bridge.trials import ChildProcesses, StartupError, node_commands, parse_args
+from grasp_sim_bridge.trials import ChildProcesses, NodeProcessError, node_commands, parse_args
 from grasp_sim_bridge.world import observation_hand_pose
 
 TRIALS_TIMEOUT_S = 240.0
@@ -179,7 +179,7 @@ def test_a_child_that_exits_is_reported_with_its_last_lines(tmp_path: Path) -> N
     try:
         children.start("fails", ["python3", "-c", "import sys; print('bad weights'); sys.exit(3)"])
         children.children[0].process.wait(timeout=10.0)
-        with pytest.raises(StartupError, match=r"fails exited with status 3:\n  fails\| bad weights"):
+        with pytest.raises(NodeProcessError, match=r"fails exited with status 3:\n  fails\| bad weights"):
             children.check()
     finally:
         children.stop()
@@ -187,7 +187,7 @@ def test_a_child_that_exits_is_reported_with_its_last_lines(tmp_path: Path) -> N
 
 def test_a_command_that_cannot_start_is_a_startup_error(tmp_path: Path) -> None:
     children = ChildProcesses(dict(os.environ), tmp_path)
-    with pytest.raises(StartupError, match="cannot start ghost"):
+    with pytest.raises(NodeProcessError, match="cannot start ghost"):
         children.start("ghost", [str(tmp_path / "no_such_program")])
     children.stop()
 

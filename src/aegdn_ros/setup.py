@@ -23,6 +23,9 @@ setup(
         "console_scripts": [
             f"detector = {PACKAGE}.detector:main",
             f"executor = {PACKAGE}.executor:main",
+            f"record = {PACKAGE}.record:main",
+            f"replay = {PACKAGE}.replay:main",
+            f"detect_bag = {PACKAGE}.offline_detect:main",
         ]
     },
 )

@@ -22,6 +22,8 @@ setup(
         "console_scripts": [
             f"bridge = {PACKAGE}.bridge:main",
             f"trials = {PACKAGE}.trials:main",
+            f"dataset_gen = {PACKAGE}.dataset_gen:main",
+            f"make_sample_bags = {PACKAGE}.make_sample_bags:main",
         ]
     },
 )

@@ -68,6 +68,7 @@ from aegdn_core.preprocess import CropResize, center_crop, prepare_input
 __all__ = [
     "AGREEMENT_MIN_FRACTION",
     "DEFAULT_BACKENDS",
+    "DEGENERATE_OPENING_PX",
     "TOP1_MAX_ANGLE_DEG",
     "TOP1_MIN_IOU",
     "Agreement",
@@ -87,6 +88,9 @@ _LOG = logging.getLogger(__name__)
 TOP1_MIN_IOU = 0.9
 TOP1_MAX_ANGLE_DEG = 5.0
 AGREEMENT_MIN_FRACTION = 0.99
+DEGENERATE_OPENING_PX = 1.0
+"""Grasps narrower than this have (almost) no area and no meaningful IoU: they match when they
+sit at the same pixel (an untrained network's width map is often negative, i.e. zero opening)."""
 
 DEFAULT_BACKENDS: tuple[tuple[str, str], ...] = tuple(
     (backend, precision) for precision in PRECISIONS for backend in BACKENDS
@@ -117,7 +121,10 @@ _P95 = 0.95
 
 @dataclass(frozen=True)
 class BenchmarkConfig:
-    """What to measure; ``backends`` lists ``(backend, precision)`` pairs (eager fp32 is always added)."""
+    """What to measure; ``backends`` lists ``(backend, precision)`` pairs (eager fp32 is always added).
+
+    ``scenes`` is the size of AE-GDN's agreement set; the peers use the first ``peer_scenes`` of them.
+    """
 
     input_size: int = 300
     dense_layers: int = 18
@@ -125,6 +132,7 @@ class BenchmarkConfig:
     warmup: int = 5
     repeats: int = 30
     scenes: int = 100
+    peer_scenes: int = 20
     device: str = "cpu"
     backends: tuple[tuple[str, str], ...] = DEFAULT_BACKENDS
     peers: bool = True
@@ -133,7 +141,7 @@ class BenchmarkConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("threads", "repeats", "scenes"):
+        for name in ("threads", "repeats", "scenes", "peer_scenes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.warmup < 0:
@@ -394,8 +402,9 @@ def _scene_inputs(scenes: Sequence[Scene], crop: CropResize, modality: str) -> t
 def _networks(config: BenchmarkConfig, scenes: Sequence[Scene]) -> list[_Network]:
     crop = _scene_crop(config.input_size)
     networks: list[_Network] = []
+    # An explicit checkpoint must load (CheckpointError otherwise); the shipped one is used if present.
     weights_path = Path(config.weights) if config.weights else default_weights_path()
-    if weights_path is not None and weights_path.is_file():
+    if config.weights or weights_path.is_file():
         loaded = load_checkpoint(weights_path)
         model_config = loaded.config
         if model_config.input_size != config.input_size:
@@ -427,7 +436,8 @@ def _networks(config: BenchmarkConfig, scenes: Sequence[Scene]) -> list[_Network
                 lambda: build_grconvnet(GRConvNetConfig(in_channels=4, input_size=config.input_size)),
             ),
         ):
-            peer_inputs = _scene_inputs(scenes, crop, modality)
+            # The peers are only for comparison: fewer scenes keep GR-ConvNet's 20 G MACs affordable.
+            peer_inputs = _scene_inputs(scenes[: config.peer_scenes], crop, modality)
             peer = _calibrate(_seeded(builder, config.seed), torch.cat(peer_inputs[:_CALIBRATION_SCENES]))
             networks.append(_Network(name, modality, peer.eval(), peer_weights, peer_inputs))
     return networks
@@ -463,6 +473,12 @@ def _agreement(
         cand_grasp = _top1(cand_maps, postprocess)
         iou = rectangle_iou(ref_grasp, cand_grasp)
         angle_deg = math.degrees(angle_difference_rad(ref_grasp.angle_rad, cand_grasp.angle_rad))
+        degenerate_match = max(ref_grasp.opening_px, cand_grasp.opening_px) < DEGENERATE_OPENING_PX and (
+            ref_grasp.center_x,
+            ref_grasp.center_y,
+        ) == (cand_grasp.center_x, cand_grasp.center_y)
+        if degenerate_match:
+            iou = 1.0
         worst_iou = min(worst_iou, iou)
         worst_angle_deg = max(worst_angle_deg, angle_deg)
         matches += iou > TOP1_MIN_IOU and angle_deg <= TOP1_MAX_ANGLE_DEG
@@ -710,6 +726,7 @@ def format_table(result: BenchmarkResult) -> str:
         f"AMX {'yes' if env['amx_tile'] else 'no'}, AVX512-BF16 {'yes' if env['avx512_bf16'] else 'no'}",
         f"input {result.config.input_size}x{result.config.input_size}, batch 1, median of {result.config.repeats} "
         f"after {result.config.warmup} warm-up; agreement on {result.config.scenes} synthetic scenes "
+        f"({min(result.config.scenes, result.config.peer_scenes)} for the peers) "
         f"(top-1 IoU > {TOP1_MIN_IOU}, angle <= {TOP1_MAX_ANGLE_DEG:g} deg, need {AGREEMENT_MIN_FRACTION:.0%})",
         "",
     ]

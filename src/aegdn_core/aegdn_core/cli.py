@@ -62,6 +62,7 @@ def _model_info(args: argparse.Namespace) -> int:
 
 def _benchmark(args: argparse.Namespace) -> int:
     from aegdn_core.benchmark import BenchmarkConfig, format_table, parse_backend_list, run_benchmark
+    from aegdn_core.errors import CheckpointError
 
     try:
         config = BenchmarkConfig(
@@ -71,17 +72,22 @@ def _benchmark(args: argparse.Namespace) -> int:
             warmup=args.warmup,
             repeats=args.repeats,
             scenes=args.scenes,
+            peer_scenes=args.peer_scenes,
             device=args.device,
             backends=parse_backend_list(args.backends),
             peers=args.peers,
             weights=args.weights,
             seed=args.seed,
-            progress=not args.json and sys.stderr.isatty() and args.progress,
+            progress=args.progress and sys.stderr.isatty(),
         )
     except ValueError as err:
         print(f"aegdn benchmark: {err}", file=sys.stderr)
         return 2
-    result = run_benchmark(config)
+    try:
+        result = run_benchmark(config)
+    except CheckpointError as err:
+        print(f"aegdn benchmark: {err}", file=sys.stderr)
+        return 2
     print(json.dumps(result.to_dict()) if args.json else format_table(result))
     return 0
 
@@ -106,6 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--warmup", type=int, default=5, help="untimed rounds first")
     bench.add_argument("--repeats", type=int, default=30, help="timed rounds; medians and p95 over these")
     bench.add_argument("--scenes", type=int, default=100, help="synthetic scenes for the agreement check")
+    bench.add_argument("--peer-scenes", type=int, default=20, help="scenes for the peers' agreement check")
     bench.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     bench.add_argument(
         "--backends", default="all", help="comma list of <backend>-<precision> (e.g. fused-bf16), or 'all'"

@@ -26,6 +26,7 @@ from aegdn_core.datasets import read_depth_tiff, read_rgb_image
 from aegdn_core.datasets.jacquard import JacquardDepth
 from aegdn_core.errors import AegdnError, InputError
 from aegdn_core.evaluation import EvaluationResult, evaluate, save_prediction_grid, threshold_key
+from aegdn_core.geometry import JACCARD_THRESHOLDS
 from aegdn_core.modality import MODALITIES
 from aegdn_core.pipeline import Detection, DetectorConfig, GraspDetector, default_weights_path
 from aegdn_core.preprocess import DEPTH_CLIP_M
@@ -47,6 +48,8 @@ _DEPTH_NPY_SUFFIX = ".npy"
 _DEPTH_TIFF_SUFFIXES = (".tif", ".tiff")
 _PERCENT = 100.0
 _UINT8_MAX = 255.0
+_MIN_DEPTH_SPAN_M = 1e-6
+"""Depth range below which a frame is drawn as flat (avoids dividing by zero)."""
 
 
 def _write(text: str) -> None:
@@ -80,7 +83,12 @@ def _add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--split-seed", type=int, default=_TRAIN_DEFAULTS.split_seed, help="seed of the split")
     parser.add_argument("--test-fraction", type=float, default=_TRAIN_DEFAULTS.test_fraction, help="held-out fraction")
-    parser.add_argument("--crop-size", type=int, default=0, help="square crop in pixels (0: largest centred)")
+    parser.add_argument(
+        "--crop-size",
+        type=int,
+        default=0,
+        help="square centre crop in pixels (0: largest centred; when evaluating, the weights' training crop)",
+    )
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
 
 
@@ -112,7 +120,7 @@ def _train_command(args: argparse.Namespace) -> int:
     )
     dataset = open_dataset(args.dataset, args.root, args.depth_map)
     result = train(config, dataset)
-    key = threshold_key(0.25)
+    key = threshold_key(JACCARD_THRESHOLDS[0])
     _write(f"stopped after epoch {result.epoch}, step {result.steps} ({result.stop_reason})")
     _write(
         f"accuracy at {key}: last {result.last_accuracy.get(key, math.nan):.4f}, "
@@ -230,7 +238,7 @@ def _depth_picture(depth_m: NDArray[np.float32]) -> NDArray[np.uint8]:
     """A grey picture of a depth map (near is bright) for depth-only frames."""
     valid = np.isfinite(depth_m) & (depth_m > 0)
     near, far = (float(depth_m[valid].min()), float(depth_m[valid].max())) if valid.any() else (0.0, DEPTH_CLIP_M)
-    span = max(far - near, 1e-6)
+    span = max(far - near, _MIN_DEPTH_SPAN_M)
     grey = np.where(valid, (far - np.nan_to_num(depth_m, nan=far)) / span, 0.0)
     return np.repeat((np.clip(grey, 0.0, 1.0) * _UINT8_MAX).astype(np.uint8)[..., None], 3, axis=2)
 
@@ -332,7 +340,9 @@ def _add_predict_parser(subparsers: Any) -> None:
     parser.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the shipped weights)")
     for name in ("fx", "fy", "cx", "cy"):
         parser.add_argument(f"--{name}", type=float, default=None, help=f"camera {name} in pixels")
-    parser.add_argument("--crop-size", type=int, default=0, help="square crop in pixels (0: largest centred)")
+    parser.add_argument(
+        "--crop-size", type=int, default=0, help="square crop in pixels (0: the weights' training crop, else largest)"
+    )
     parser.add_argument("--device", default="cpu", help="auto, cpu, cuda or cuda:N")
     parser.add_argument("--out", type=Path, required=True, help="picture with the grasps drawn (PNG)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")

@@ -8,6 +8,7 @@ the camera frame, and express it in the base frame.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -34,9 +35,14 @@ from aegdn_core.model import AEGDN, ModelConfig
 from aegdn_core.postprocess import PostprocessConfig, decode_maps, detect_grasps
 from aegdn_core.preprocess import CropResize, center_crop, crop_from_roi, prepare_input
 
-__all__ = ["Detection", "DetectorConfig", "GraspCandidate", "GraspDetector", "default_weights_path"]
+__all__ = [
+    "CROP_METADATA_KEY",
+    "Detection", "DetectorConfig", "GraspCandidate", "GraspDetector", "default_weights_path"]
 
 _LOG = logging.getLogger(__name__)
+
+CROP_METADATA_KEY = "crop_size_px"
+"""Checkpoint metadata key: the square crop (pixels) the weights were trained on; 0 = the largest square."""
 
 _SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "aegdn_rgbd_synthetic.safetensors"
 
@@ -50,7 +56,8 @@ def default_weights_path() -> Path:
 class DetectorConfig:
     """Where to look in the frame and how to turn maps into grasps.
 
-    ``crop_size_px`` 0 takes the largest centred square; ``roi_xywh`` (x, y, width, height), when
+    ``crop_size_px`` 0 takes the crop the weights were trained with (see :meth:`GraspDetector.from_checkpoint`),
+    or the largest centred square for weights that do not say; ``roi_xywh`` (x, y, width, height), when
     given, overrides the centred crop with the largest square centred in that region.
     """
 
@@ -124,8 +131,17 @@ class GraspDetector:
     def from_checkpoint(
         cls, weights: str | Path | None = None, config: DetectorConfig | None = None, device: str = "cpu"
     ) -> GraspDetector:
-        """A detector with the weights of a checkpoint in our safe format (default: the shipped ones)."""
+        """A detector with the weights of a checkpoint in our safe format (default: the shipped ones).
+
+        Weights carry the crop they were trained on (metadata ``crop_size_px``): with ``crop_size_px`` 0 and
+        no region of interest, the detector uses it, so objects appear at the scale the network learnt.
+        """
         loaded = load_checkpoint(Path(weights) if weights else default_weights_path(), device="cpu")
+        config = config or DetectorConfig()
+        trained_crop_px = int(loaded.metadata.get(CROP_METADATA_KEY, "0") or 0)
+        if config.crop_size_px == 0 and config.roi_xywh is None and trained_crop_px > 0:
+            config = dataclasses.replace(config, crop_size_px=trained_crop_px)
+            _LOG.info("using the %d px centre crop the weights were trained with", trained_crop_px)
         return cls(loaded.model, loaded.config, config, device)
 
     def predict_maps(self, network_input: NDArray[np.float32]) -> tuple[NDArray[np.float32], ...]:

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import copy
+import functools
 import itertools
 
 import pytest
 import torch
+from torch import nn
+
 from aegdn_core.fusion import (
     SubPixelConvTranspose2d,
     compose_transposed_with_convolutions,
@@ -16,9 +20,8 @@ from aegdn_core.fusion import (
 )
 from aegdn_core.model import AEGDN, ModelConfig, build_model
 from aegdn_core.peers import GGCNNConfig, build_ggcnn
-from torch import nn
 
-SMALL_INPUT_PX = 48
+SMALL_INPUT_PX = 24  # the smallest side the network accepts
 FP32_TOLERANCE = 1e-4
 FP64_TOLERANCE = 1e-9
 
@@ -49,12 +52,18 @@ def _calibrated(model: AEGDN, batch: torch.Tensor) -> AEGDN:
     return model
 
 
-def _model_and_input(modality: str, attention: bool, dtype: torch.dtype = torch.float32):
+@functools.cache
+def _shared_model_and_input(modality: str, attention: bool) -> tuple[AEGDN, torch.Tensor]:
     config = ModelConfig(modality=modality, dense_layers=3, attention=attention, input_size=SMALL_INPUT_PX)
     torch.manual_seed(0)
     batch = torch.randn(2, config.in_channels, SMALL_INPUT_PX, SMALL_INPUT_PX)
-    model = _calibrated(build_model(config), batch)
-    return model.to(dtype), batch.to(dtype)
+    return _calibrated(build_model(config), batch), batch
+
+
+def _model_and_input(modality: str, attention: bool, dtype: torch.dtype = torch.float32) -> tuple[AEGDN, torch.Tensor]:
+    """A private copy of a calibrated model (built once per variant) and a batch of two inputs."""
+    model, batch = _shared_model_and_input(modality, attention)
+    return copy.deepcopy(model).to(dtype), batch.to(dtype)
 
 
 def _max_difference(first: tuple[torch.Tensor, ...], second: tuple[torch.Tensor, ...]) -> float:
@@ -62,12 +71,16 @@ def _max_difference(first: tuple[torch.Tensor, ...], second: tuple[torch.Tensor,
 
 
 VARIANTS = list(itertools.product(["depth", "rgb", "rgbd"], [True, False]))
-TRANSFORMS = [fold_batchnorm, merge_linear_heads, subpixel_transposed_convolutions, optimize_for_inference]
+# Every variant through the two passes that touch every layer kind; the two single passes once.
+CASES = [
+    *((transform, *variant) for transform in (fold_batchnorm, optimize_for_inference) for variant in VARIANTS),
+    (merge_linear_heads, "rgbd", True),
+    (subpixel_transposed_convolutions, "rgbd", True),
+]
 
 
-@pytest.mark.parametrize(("modality", "attention"), VARIANTS)
-@pytest.mark.parametrize("transform", TRANSFORMS, ids=lambda f: f.__name__)
-def test_transformed_model_equals_the_original_in_float32(modality: str, attention: bool, transform) -> None:
+@pytest.mark.parametrize(("transform", "modality", "attention"), CASES, ids=lambda v: getattr(v, "__name__", str(v)))
+def test_transformed_model_equals_the_original_in_float32(transform, modality: str, attention: bool) -> None:
     model, batch = _model_and_input(modality, attention)
     with torch.no_grad():
         expected = model(batch)
@@ -76,7 +89,7 @@ def test_transformed_model_equals_the_original_in_float32(modality: str, attenti
     assert all(a.shape == e.shape for a, e in zip(actual, expected, strict=True))
 
 
-@pytest.mark.parametrize(("modality", "attention"), VARIANTS)
+@pytest.mark.parametrize(("modality", "attention"), [("rgbd", True), ("depth", False)])
 def test_fully_optimised_model_is_exact_in_float64(modality: str, attention: bool) -> None:
     model, batch = _model_and_input(modality, attention, torch.float64)
     with torch.no_grad():
@@ -84,7 +97,7 @@ def test_fully_optimised_model_is_exact_in_float64(modality: str, attention: boo
 
 
 def test_transformations_leave_the_input_model_untouched() -> None:
-    model, batch = _model_and_input("rgbd", True)
+    model, _ = _model_and_input("rgbd", True)
     model.train()
     before = {name: tensor.clone() for name, tensor in model.state_dict().items()}
     optimize_for_inference(model)

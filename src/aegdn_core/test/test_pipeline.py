@@ -142,3 +142,17 @@ def test_negative_crop_and_depth_window_settings_are_refused() -> None:
         DetectorConfig(crop_size_px=-1)
     with pytest.raises(InputError, match="depth_radius_px"):
         DetectorConfig(depth_radius_px=-1)
+
+
+def test_weights_bring_the_crop_they_were_trained_on_unless_one_is_given(tmp_path) -> None:
+    from aegdn_core.checkpoint import save_checkpoint
+    from aegdn_core.pipeline import CROP_METADATA_KEY
+
+    config = ModelConfig(dense_layers=2, input_size=48)
+    weights = tmp_path / "small.safetensors"
+    save_checkpoint(weights, build_model(config), config, {CROP_METADATA_KEY: "336"})
+    assert GraspDetector.from_checkpoint(weights).config.crop_size_px == 336
+    assert GraspDetector.from_checkpoint(weights, DetectorConfig(crop_size_px=400)).config.crop_size_px == 400
+    untagged = tmp_path / "untagged.safetensors"
+    save_checkpoint(untagged, build_model(config), config)
+    assert GraspDetector.from_checkpoint(untagged).config.crop_size_px == 0

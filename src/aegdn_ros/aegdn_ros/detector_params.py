@@ -104,7 +104,8 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
         "crop_size",
         0,
-        "Side in pixels of the square centre crop fed to the network. 0: the largest square that fits.",
+        "Side in pixels of the square centre crop fed to the network. 0: the crop the weights were trained on "
+        "(stored in the checkpoint), else the largest square that fits.",
         integer_range=(0, _MAX_IMAGE_SIDE_PX, 1),
     ),
     ParameterSpec(

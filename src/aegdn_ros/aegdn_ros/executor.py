@@ -19,6 +19,7 @@ Interfaces: ``src/aegdn_ros/README_executor.md``.
 from __future__ import annotations
 
 import math
+import signal
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -573,8 +574,9 @@ class GraspExecutorNode(Node):
 
     def _call(self, client: Client, request: Any, stage: str, config: ExecutorConfig) -> Any:
         timeout_s = config.service_timeout_s
+        name = self.resolve_service_name(client.srv_name)
         if not client.wait_for_service(timeout_sec=timeout_s):
-            raise _StageError(stage, f"service {client.srv_name} is not available (waited {timeout_s:.0f} s)")
+            raise _StageError(stage, f"service {name} is not available (waited {timeout_s:.0f} s)")
         done = threading.Event()
         future = client.call_async(request)
         future.add_done_callback(lambda _: done.set())
@@ -584,10 +586,10 @@ class GraspExecutorNode(Node):
             if not self.context.ok() or time.monotonic() > deadline:
                 client.remove_pending_request(future)
                 reason = "the node is shutting down" if not self.context.ok() else f"no answer within {timeout_s:.0f} s"
-                raise _StageError(stage, f"service {client.srv_name}: {reason}")
+                raise _StageError(stage, f"service {name}: {reason}")
         response = future.result()
         if response is None:
-            raise _StageError(stage, f"service {client.srv_name} failed: {future.exception()}")
+            raise _StageError(stage, f"service {name} failed: {future.exception()}")
         return response
 
 
@@ -607,6 +609,8 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # A second Ctrl-C (or the trial runner's SIGINT after the terminal's) must not cut the clean-up short.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         executor.shutdown()
         if node is not None:
             node.destroy_node()

@@ -70,8 +70,9 @@ class PickConfig:
     max_reach_m: float = 0.855
     """Farthest hand position from the base origin at any waypoint (Franka Panda: 855 mm)."""
     tool_offset_m: float = FRANKA_TOOL_OFFSET_M
-    grasp_depth_offset_m: float = 0.015
-    """How far beyond the detected surface point, along the approach, the fingertips close."""
+    grasp_depth_offset_m: float = 0.020
+    """How far beyond the detected surface point, along the approach, the fingertips close (the synthetic
+    labels were verified closing 20 mm below the surface: see grasp_sim_bridge/DATASET.md)."""
     min_grasp_z_m: float = 0.012
     """Lowest closing point (fingertip centre): a grasp is never closed lower, where the fingers hit the table."""
     pregrasp_distance_m: float = 0.10

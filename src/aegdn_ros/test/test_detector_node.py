@@ -332,6 +332,9 @@ class Detector:
     process: subprocess.Popen
     log: LogCapture
     harness: Harness
+    without_weights: subprocess.Popen
+    """A second start, with a checkpoint path that does not exist; run alongside to save a start-up."""
+    missing_weights: Path
 
 
 def _tiny_weights(directory: Path) -> Path:
@@ -354,7 +357,8 @@ def _stop(process: subprocess.Popen) -> int:
 
 @pytest.fixture(scope="module")
 def detector(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Detector]:
-    weights = _tiny_weights(tmp_path_factory.mktemp("detector"))
+    directory = tmp_path_factory.mktemp("detector")
+    weights, missing = _tiny_weights(directory), directory / "missing.safetensors"
     command = [
         "ros2", "run", "aegdn_ros", "detector", "--ros-args",
         "--params-file", str(PARAMS_FILE),
@@ -368,6 +372,11 @@ def detector(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Detector]:
     ]  # fmt: skip
     env = {**os.environ, "RCUTILS_COLORIZED_OUTPUT": "0", "PYTHONUNBUFFERED": "1"}
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    without_weights = subprocess.Popen(
+        ["ros2", "run", "aegdn_ros", "detector", "--ros-args", "-r", "__node:=detector_without_weights",
+         "-p", f"weights:={missing}"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    )  # fmt: skip
     context = Context()
     rclpy.init(context=context)
     harness = None
@@ -377,8 +386,9 @@ def detector(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Detector]:
         ready = log.wait_for(r"detector ready", timeout_s=STARTUP_TIMEOUT_S)
         assert ready is not None, f"the detector did not start:\n{log.text()}"
         assert harness.wait_for_detector(timeout_s=WAIT_S), "the detector's topics were not discovered"
-        yield Detector(process, log, harness)
+        yield Detector(process, log, harness, without_weights, missing)
     finally:
+        _stop(without_weights)
         _stop(process)
         if harness is not None:
             harness.close()
@@ -660,15 +670,10 @@ def test_the_node_stops_cleanly_on_ctrl_c_without_a_traceback(detector: Detector
     assert "Traceback" not in detector.log.text()
 
 
-def test_missing_weights_stop_the_node_with_one_fatal_line_naming_the_parameter(tmp_path: Path) -> None:
-    missing = tmp_path / "missing.safetensors"
-    result = subprocess.run(
-        ["ros2", "run", "aegdn_ros", "detector", "--ros-args", "-r", "__node:=detector_without_weights",
-         "-p", f"weights:={missing}"],
-        capture_output=True, text=True, timeout=STARTUP_TIMEOUT_S, check=False,
-    )  # fmt: skip
-    assert result.returncode == 1
-    output = result.stdout + result.stderr
+def test_missing_weights_stop_the_node_with_one_fatal_line_naming_the_parameter(detector: Detector) -> None:
+    output, _ = detector.without_weights.communicate(timeout=STARTUP_TIMEOUT_S)
+    assert detector.without_weights.returncode == 1
+    missing = detector.missing_weights
     fatal = [line for line in output.splitlines() if "[FATAL]" in line]
     assert len(fatal) == 1
     assert "parameter 'weights'" in fatal[0]

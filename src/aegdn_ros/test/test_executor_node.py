@@ -29,9 +29,11 @@ from rclpy.node import Node
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from aegdn_core.errors import InputError
 from aegdn_interfaces.msg import Grasp, GraspArray
 from aegdn_interfaces.srv import ExecuteGrasp, GetGraspOutcome, MoveHand, PickObjects, SetGripper
 from aegdn_ros.conversions import matrix_to_pose, ns_to_time, pose_to_matrix
+from aegdn_ros.executor import EXECUTOR_PARAMETERS, executor_config_from_values
 
 OBSERVATION = np.array([[1.0, 0, 0, 0.435], [0, -1.0, 0, 0], [0, 0, -1.0, 0.54], [0, 0, 0, 1.0]])
 GRASP_POINT_M = (0.5, 0.05, 0.04)
@@ -300,3 +302,57 @@ def test_an_invalid_mode_is_refused_at_run_time(harness: Harness) -> None:
     result = set_mode(harness, "juggle")
     assert not result.results[0].successful
     assert "parameter 'mode' must be one of ['single', 'multi']" in result.results[0].reason
+
+
+EXECUTOR_DEFAULTS = {parameter.name: parameter.default for parameter in EXECUTOR_PARAMETERS}
+
+
+def test_the_default_parameters_make_a_valid_config() -> None:
+    config = executor_config_from_values(EXECUTOR_DEFAULTS)
+    assert config.mode == "single"
+    assert config.pick.max_opening_m == pytest.approx(0.08)
+    assert config.pick.max_approach_tilt_rad == pytest.approx(math.radians(20.0))
+    np.testing.assert_allclose(config.T_base_observation, OBSERVATION, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "message"),
+    [
+        ("mode", "all", r"parameter 'mode' must be one of \['single', 'multi'\]"),
+        ("max_picks", 0, "parameter 'max_picks' must be an integer >= 1"),
+        ("min_quality", float("nan"), "parameter 'min_quality' must be a finite number"),
+        ("max_approach_tilt_deg", 120.0, r"parameter 'max_approach_tilt_deg' must lie in \[0.0, 90.0\]"),
+        ("workspace_min", [0.2, 0.0], "parameter 'workspace_min' must be 3 finite numbers"),
+        ("observation_pose", [0.4, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], "parameter 'observation_pose': quaternion norm"),
+        ("base_frame", "", "parameter 'base_frame' must be a non-empty string"),
+        ("autostart", 1, "parameter 'autostart' must be true or false"),
+        ("workspace_max", [0.1, 0.1, 0.1], "workspace_min_m must be finite and below workspace_max_m"),
+    ],
+)
+def test_an_unusable_parameter_is_refused_with_its_name(name: str, value: object, message: str) -> None:
+    with pytest.raises(InputError, match=message):
+        executor_config_from_values({**EXECUTOR_DEFAULTS, name: value})
+
+
+def test_a_missing_parameter_is_named() -> None:
+    values = dict(EXECUTOR_DEFAULTS)
+    del values["tool_offset_m"]
+    with pytest.raises(InputError, match=r"missing executor parameters: \['tool_offset_m'\]"):
+        executor_config_from_values(values)
+
+
+def test_a_missing_arm_service_ends_the_pick_with_its_name(harness: Harness) -> None:
+    command = [
+        "ros2", "run", "aegdn_ros", "executor", "--ros-args", "-r", "__node:=executor_without_arm",
+        "-p", "move_hand_service:=no_arm_here", "-p", "service_timeout:=1.0",
+    ]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        response = harness.call(PickObjects, "/executor_without_arm/pick", PickObjects.Request())
+    finally:
+        process.send_signal(signal.SIGINT)
+        process.wait(timeout=15)
+    (attempt,) = response.attempts
+    assert attempt.stage == "observe"
+    assert not attempt.executed
+    assert "service /no_arm_here is not available (waited 1 s)" in attempt.message

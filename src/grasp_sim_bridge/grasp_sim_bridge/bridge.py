@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -443,6 +444,8 @@ class SimBridgeNode(Node):
         return info
 
     def _on_tick(self, world: SimWorld, frame_due: bool) -> None:
+        if not self.context.ok():
+            return
         stamp = ns_to_time(_stamp_ns(world))
         self._clock_pub.publish(Clock(clock=stamp))
         if not frame_due:
@@ -467,6 +470,8 @@ class SimBridgeNode(Node):
         self._color_pub.publish(array_to_image(frame.rgb, "rgb8", camera_header))
 
     def _publish_state(self, world: SimWorld) -> None:
+        if not self.context.ok():
+            return
         stamp = ns_to_time(_stamp_ns(world))
         self._clock_pub.publish(Clock(clock=stamp))
         self._publish_arm(stamp, world.hand_pose(), world)
@@ -633,6 +638,8 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # A second Ctrl-C (or the trial runner's SIGINT after the terminal's) must not cut the clean-up short.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         if node is not None:
             node.close()
         executor.shutdown()

@@ -32,7 +32,7 @@ import multiprocessing
 import os
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -95,11 +95,11 @@ _QUIET_LOGGERS = ("grasp_sim_bridge.rendering", "grasp_sim_bridge.world", "grasp
 
 
 def _default_label_config() -> LabelConfig:
-    return LabelConfig(centres_per_object=4, max_trials_per_scene=12)
+    return LabelConfig(centres_per_object=4, max_trials_per_scene=10)
 
 
 def _default_hand_config() -> FloatingHandConfig:
-    return FloatingHandConfig(approach_speed_m_s=0.15, lift_speed_m_s=0.2, solver_iterations=50)
+    return FloatingHandConfig(approach_speed_m_s=0.25, lift_speed_m_s=0.3, solver_iterations=50)
 
 
 @dataclass(frozen=True)
@@ -286,7 +286,9 @@ class SceneGenerator:
                 results = verify_candidates(hand, frame, chosen, body_ids, config.label)
             renderer = world.renderer_name
         held = [result for result in results if result.trial.success]
-        pixels = {spec.name: int(np.sum(frame.segmentation == body)) for spec, body in zip(specs, body_ids, strict=True)}
+        pixels = {
+            spec.name: int(np.sum(frame.segmentation == body)) for spec, body in zip(specs, body_ids, strict=True)
+        }
         entry: dict[str, Any] = {
             "index": index,
             "seed": plan.seed,
@@ -313,7 +315,9 @@ class SceneGenerator:
         if held:
             self._write_scene(plan, frame, body_ids, [result.candidate.rectangle for result in held])
         entry["seconds"] = time.perf_counter() - started
-        _write_json_atomically(self._out / LEDGER_DIR / f"{plan.view_id}.json", entry)
+        ledger = self._out / LEDGER_DIR
+        ledger.mkdir(parents=True, exist_ok=True)
+        _write_json_atomically(ledger / f"{plan.view_id}.json", entry)
         return entry
 
     def _write_scene(
@@ -430,8 +434,14 @@ def generate_dataset(
     written = sum(1 for entry in ledger.values() if entry["written"])
     limit = MAX_ATTEMPT_FACTOR * config.scenes
     indices = _pending_indices(ledger)
-    bar = tqdm(total=config.scenes, initial=min(written, config.scenes), unit="scene", disable=not progress,
-               desc=f"{config.split} scenes", dynamic_ncols=True)
+    bar = tqdm(
+        total=config.scenes,
+        initial=min(written, config.scenes),
+        unit="scene",
+        disable=not progress,
+        desc=f"{config.split} scenes",
+        dynamic_ncols=True,
+    )
 
     def record(entry: dict[str, Any]) -> None:
         nonlocal written
@@ -439,7 +449,9 @@ def generate_dataset(
         if entry["written"]:
             written += 1
             bar.update(1)
-        bar.set_postfix(skipped=sum(1 for e in ledger.values() if not e["written"]), s_per_scene=f"{entry['seconds']:.2f}")
+        bar.set_postfix(
+            skipped=sum(1 for e in ledger.values() if not e["written"]), s_per_scene=f"{entry['seconds']:.2f}"
+        )
 
     try:
         if workers <= 1:
@@ -467,9 +479,10 @@ def _run_pool(
     log_level: int,
     indices: Iterator[int],
     limit: int,
-    written: Any,
-    record: Any,
+    written: Callable[[], int],
+    record: Callable[[dict[str, Any]], None],
 ) -> None:
+    """Feed scene indices to ``workers`` spawned processes, at most two each in flight, until enough are written."""
     context = multiprocessing.get_context("spawn")
     window = 2 * workers
     with context.Pool(workers, initializer=_init_worker, initargs=(config, str(out), log_level)) as pool:

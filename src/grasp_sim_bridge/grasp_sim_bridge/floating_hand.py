@@ -166,7 +166,7 @@ def floating_hand_urdf(mesh_dir: str) -> str:
     def finger(name: str, side: float, yaw_rad: float) -> str:
         return (
             f'  <link name="{name}">\n'
-            f"    <contact><friction_anchor/><stiffness value=\"{_FINGER_CONTACT_STIFFNESS}\"/>"
+            f'    <contact><friction_anchor/><stiffness value="{_FINGER_CONTACT_STIFFNESS}"/>'
             f'<damping value="{_FINGER_CONTACT_DAMPING}"/></contact>\n'
             f'    <inertial><origin xyz="0 {0.01 * side} 0.02"/><mass value="{_FINGER_MASS_KG}"/>'
             f"<inertia {inertia}/></inertial>\n"
@@ -179,7 +179,8 @@ def floating_hand_urdf(mesh_dir: str) -> str:
         return (
             f'  <joint name="{name}" type="prismatic"><parent link="panda_hand"/><child link="{child}"/>'
             f'<origin xyz="0 0 {FINGER_JOINT_Z_IN_HAND_M}"/><axis xyz="0 {side:g} 0"/>'
-            f'<limit effort="{_FINGER_URDF_EFFORT_N}" lower="0" upper="{PANDA_MAX_OPENING_M / 2}" velocity="0.2"/></joint>\n'
+            f'<limit effort="{_FINGER_URDF_EFFORT_N}" lower="0" upper="{PANDA_MAX_OPENING_M / 2}" '
+            'velocity="0.2"/></joint>\n'
         )
 
     return (
@@ -266,8 +267,9 @@ class FloatingHand:
         iterations = self._config.solver_iterations or sim.solver_iterations
         client.setPhysicsEngineParameter(fixedTimeStep=sim.time_step_s, numSolverIterations=iterations)
         centre_x_m, centre_y_m = sim.table_centre_xy_m
-        client.loadURDF("table/table.urdf", [centre_x_m, centre_y_m, sim.table_top_z_m - TABLE_URDF_TOP_Z_M],
-                        useFixedBase=True)
+        client.loadURDF(
+            "table/table.urdf", [centre_x_m, centre_y_m, sim.table_top_z_m - TABLE_URDF_TOP_Z_M], useFixedBase=True
+        )
         self._objects = []
         for placed in objects:
             body = client.loadURDF(
@@ -331,8 +333,9 @@ class FloatingHand:
         descent_error_m = float(np.linalg.norm(reached - hand_goal[:3, 3]))
         rest_z_m = self._height(target)
         self._close()
-        self._move_line(reached, reached + np.array([0.0, 0.0, config.lift_distance_m]), quaternion,
-                        config.lift_speed_m_s)
+        self._move_line(
+            reached, reached + np.array([0.0, 0.0, config.lift_distance_m]), quaternion, config.lift_speed_m_s
+        )
         self._steps(config.hold_time_s)
         gain_m = self._height(target) - rest_z_m
         in_contact = any(
@@ -352,9 +355,7 @@ class FloatingHand:
         client = self._client
         client.resetBasePositionAndOrientation(self._hand, position_m.tolist(), quaternion)
         client.resetBaseVelocity(self._hand, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-        client.changeConstraint(
-            self._constraint, position_m.tolist(), quaternion, maxForce=self._config.hand_force_n
-        )
+        client.changeConstraint(self._constraint, position_m.tolist(), quaternion, maxForce=self._config.hand_force_n)
         for finger in (0, 1):
             client.resetJointState(self._hand, finger, opening_m / 2, 0.0)
         self._command_fingers(opening_m / 2)

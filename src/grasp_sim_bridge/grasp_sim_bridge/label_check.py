@@ -66,10 +66,18 @@ def check_label(config: GeneratorConfig, out_dir: str, entry: dict[str, Any], la
         both = np.isfinite(stored_depth) & np.isfinite(frame.depth_m)
         depth_error_m = float(np.max(np.abs(stored_depth[both] - frame.depth_m[both]))) if both.any() else math.inf
         target = body_ids[plan.objects.index(entry["label_objects"][label_index])]
-        located = rectangle_grasp_pose(rectangles[label_index], frame.depth_m, frame.K, frame.T_base_camera, config.label)
+        located = rectangle_grasp_pose(
+            rectangles[label_index], frame.depth_m, frame.K, frame.T_base_camera, config.label
+        )
         if located is None:
-            return {"sample_id": stem, "label": label_index, "held": False, "other_object": False,
-                    "depth_error_m": depth_error_m, "message": "no depth under the label's centre"}
+            return {
+                "sample_id": stem,
+                "label": label_index,
+                "held": False,
+                "other_object": False,
+                "depth_error_m": depth_error_m,
+                "message": "no depth under the label's centre",
+            }
         T_base_grasp, opening_m = located
         outcome = world.execute_top_down_grasp(T_base_grasp, opening_m)
     held = outcome.success and outcome.body_id == target
@@ -118,7 +126,7 @@ def check_labels(
     low, high = wilson_interval(held, len(results))
     return {
         "method": "random labels executed with the full Panda arm in a rebuilt scene "
-        "(SimWorld.execute_top_down_grasp, pose from the re-rendered depth as the detector computes it)",
+        "(SimWorld.execute_top_down_grasp; pose from the re-rendered depth by labelling.rectangle_grasp_pose)",
         "labels_tried": len(results),
         "held": held,
         "success_rate": held / len(results),

@@ -2,17 +2,21 @@
 
 1. **Candidates** (:func:`sample_candidates`): for each object seen in the frame, grasp centres are
    drawn on its (slightly eroded) segmentation mask and tried at every ``angle_step_deg`` about the
-   optical axis. The rectangle is turned into a grasp pose exactly as the detector's pipeline does
-   (:func:`rectangle_grasp_pose`: median depth in an 11×11 window under the centre, deprojection,
-   approach along the optical axis), and the object's visible points are taken into that pose's
-   frame: those inside the fingers' slab and above the fingertips fix the opening (their extent
-   along the closing line plus ``clearance_m`` per side, the centre moved to the middle of that
-   extent). The candidate is kept when the opening fits the Panda (``<= 0.08 m``), both finger
-   footprints are free down to the fingertips (nothing of the scene, table included, above the tips
-   where a finger lands) and no other object lies between the jaws.
+   optical axis. The object's visible points are taken into the candidate's grasp frame: those
+   inside the fingers' slab and above the fingertips fix the opening (their extent along the
+   closing line plus ``clearance_m`` per side, the centre moved to the middle of that extent). The
+   candidate is kept when the opening fits the Panda (``<= 0.08 m``), both fingertip footprints are
+   free down to the fingertips (nothing of the scene, table included, above the tips where a
+   finger lands) and no other object lies between the jaws.
 2. **Verification** (:func:`verify_candidates`): each kept candidate, up to a budget per scene, is
    executed with the free-floating Panda hand of :mod:`grasp_sim_bridge.floating_hand`; only held
    grasps become labels.
+
+The depth rule (:func:`rectangle_grasp_pose`) is the detector pipeline's (median depth within
+5 px of the centre, deprojection, approach along the optical axis) plus a push of
+``grasp_depth_below_surface_m`` along the approach, reduced where the fingertips would come
+within ``floor_clearance_m`` of what the depth image shows under them. Candidates, verification
+and whoever executes the labels must all use it.
 
 A label's ``opening_px`` is the verified opening converted at the depth read under its centre,
 ``opening_m · fx / z``, so the detector's own conversion back (``opening_px · z / fx``) gives the
@@ -94,7 +98,7 @@ class LabelConfig:
     min_extent_m: float = 0.005
     footprint_margin_m: float = 0.003
     """Added around each fingertip's footprint when checking that it lands on nothing."""
-    grasp_depth_below_surface_m: float = 0.012
+    grasp_depth_below_surface_m: float = 0.02
     clamp_to_floor: bool = True
     floor_clearance_m: float = 0.003
     depth_radius_px: int = DEFAULT_DEPTH_RADIUS_PX
@@ -155,35 +159,49 @@ class VerifiedCandidate:
     trial: HandTrial
 
 
-def _window_points(
-    depth_m: NDArray[np.floating],
-    K: NDArray[np.floating],
-    u: float,
-    v: float,
-    surface_m: float,
-    radius_m: float,
-    segmentation: NDArray[np.integer] | None = None,
-) -> tuple[NDArray[np.float64], NDArray[np.int32] | None]:
-    """Optical-frame points ``[M, 3]`` (and body ids) of the pixels that can lie within ``radius_m`` of the grasp axis."""
-    depth = np.asarray(depth_m)
-    valid = np.isfinite(depth) & (depth > 0)
-    nearest_m = float(depth[valid].min())
-    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-    off_axis_px = max(abs(u - cx), abs(v - cy))
-    # Nearer points (tall neighbours) appear further from the centre than the grasp's own depth suggests.
-    half_px = math.ceil(fx * radius_m / nearest_m + off_axis_px * max(0.0, surface_m / nearest_m - 1.0)) + _WINDOW_PAD_PX
-    height, width = depth.shape
-    row, column = round(v), round(u)
-    rows = slice(max(0, row - half_px), min(height, row + half_px + 1))
-    columns = slice(max(0, column - half_px), min(width, column + half_px + 1))
-    z = depth[rows, columns].astype(np.float64)
-    grid_rows, grid_columns = np.mgrid[rows, columns]
-    keep = valid[rows, columns]
-    points = np.stack(
-        [(grid_columns[keep] - cx) * z[keep] / fx, (grid_rows[keep] - cy) * z[keep] / fy, z[keep]], axis=1
-    )
-    bodies = None if segmentation is None else np.asarray(segmentation)[rows, columns][keep].astype(np.int32)
-    return points, bodies
+class _DepthView:
+    """A depth image as optical-frame points, with its segmentation, cut into windows around grasp axes."""
+
+    def __init__(
+        self, depth_m: NDArray[np.floating], K: NDArray[np.floating], segmentation: NDArray[np.integer] | None = None
+    ) -> None:
+        self.depth = np.asarray(depth_m)
+        self.K = np.asarray(K, dtype=np.float64)
+        self.valid = np.isfinite(self.depth) & (self.depth > 0)
+        if not self.valid.any():
+            raise InputError("the frame has no valid depth")
+        self.nearest_m = float(self.depth[self.valid].min())
+        height, width = self.depth.shape
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        z = self.depth.astype(np.float64)
+        columns, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+        self.points = np.stack([(columns - cx) * z / fx, (rows - cy) * z / fy, z], axis=2)
+        self.segmentation = None if segmentation is None else np.asarray(segmentation)
+
+    def surface_point(self, u: float, v: float, surface_m: float) -> NDArray[np.float64]:
+        """The optical-frame point at pixel ``(u, v)`` and depth ``surface_m``."""
+        K = self.K
+        return np.array([(u - K[0, 2]) * surface_m / K[0, 0], (v - K[1, 2]) * surface_m / K[1, 1], surface_m])
+
+    def window(
+        self, u: float, v: float, surface_m: float, radius_m: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.int32] | None]:
+        """Points ``[M, 3]`` (and body ids) of the pixels that can lie within ``radius_m`` of the grasp axis."""
+        fx, cx, cy = self.K[0, 0], self.K[0, 2], self.K[1, 2]
+        off_axis_px = max(abs(u - cx), abs(v - cy))
+        # Nearer points (tall neighbours) appear further from the centre than the grasp's own depth suggests.
+        half_px = (
+            math.ceil(fx * radius_m / self.nearest_m + off_axis_px * max(0.0, surface_m / self.nearest_m - 1.0))
+            + _WINDOW_PAD_PX
+        )
+        height, width = self.depth.shape
+        row, column = round(v), round(u)
+        rows = slice(max(0, row - half_px), min(height, row + half_px + 1))
+        columns = slice(max(0, column - half_px), min(width, column + half_px + 1))
+        keep = self.valid[rows, columns]
+        points = self.points[rows, columns][keep]
+        bodies = None if self.segmentation is None else self.segmentation[rows, columns][keep].astype(np.int32)
+        return points, bodies
 
 
 @dataclass(frozen=True)
@@ -234,10 +252,6 @@ def _reach_radius_m(config: LabelConfig) -> float:
     return math.hypot(half_slab_m, config.max_opening_m / 2 + FINGER_THICKNESS_M + config.footprint_margin_m)
 
 
-def _surface_point(K: NDArray[np.floating], u: float, v: float, surface_m: float) -> NDArray[np.float64]:
-    return np.array([(u - K[0, 2]) * surface_m / K[0, 0], (v - K[1, 2]) * surface_m / K[1, 1], surface_m])
-
-
 def rectangle_grasp_pose(
     rectangle: GraspRectangle,
     depth_m: NDArray[np.floating],
@@ -254,31 +268,33 @@ def rectangle_grasp_pose(
     ``floor_clearance_m`` above whatever the depth image shows under them.
     """
     settings = config if config is not None else LabelConfig()
-    depth = np.asarray(depth_m)
-    height, width = depth.shape
-    matrix = np.asarray(K, dtype=np.float64)
-    intrinsics = CameraIntrinsics.from_k(matrix.ravel(), width, height)
-    surface_m = robust_depth_m(depth, rectangle.center_x, rectangle.center_y, settings.depth_radius_px)
+    return _pose_in_view(_DepthView(depth_m, K), rectangle, T_base_camera, settings)
+
+
+def _pose_in_view(
+    view: _DepthView, rectangle: GraspRectangle, T_base_camera: NDArray[np.floating], config: LabelConfig
+) -> tuple[NDArray[np.float64], float] | None:
+    height, width = view.depth.shape
+    intrinsics = CameraIntrinsics.from_k(view.K.ravel(), width, height)
+    surface_m = robust_depth_m(view.depth, rectangle.center_x, rectangle.center_y, config.depth_radius_px)
     if not math.isfinite(surface_m):
         return None
     pose = grasp_pose_in_camera(DetectedGrasp(rectangle, 1.0), surface_m, intrinsics)
-    offset_m = settings.grasp_depth_below_surface_m
-    if settings.clamp_to_floor:
-        points, _ = _window_points(
-            depth, matrix, rectangle.center_x, rectangle.center_y, surface_m, _reach_radius_m(settings)
-        )
-        surface_point = _surface_point(matrix, rectangle.center_x, rectangle.center_y, surface_m)
-        frame = _GraspFrame.of(points, surface_point, rectangle.angle_rad)
-        offset_m = _grasp_offset_m(frame, pose.opening_m, settings)
+    offset_m = config.grasp_depth_below_surface_m
+    if config.clamp_to_floor:
+        points, _ = view.window(rectangle.center_x, rectangle.center_y, surface_m, _reach_radius_m(config))
+        surface_point = view.surface_point(rectangle.center_x, rectangle.center_y, surface_m)
+        offset_m = _grasp_offset_m(_GraspFrame.of(points, surface_point, rectangle.angle_rad), pose.opening_m, config)
     T_camera_grasp = np.array(pose.T_frame_grasp)
     T_camera_grasp[:3, 3] += offset_m * T_camera_grasp[:3, 2]
     return np.asarray(T_base_camera, dtype=np.float64) @ T_camera_grasp, pose.opening_m
 
 
-def _fit_candidate(frame: Frame, table_id: int, config: LabelConfig, u: float, v: float, angle_rad: float,
-                   body_id: int) -> GraspCandidate | None:
+def _fit_candidate(
+    view: _DepthView, table_id: int, config: LabelConfig, u: float, v: float, angle_rad: float, body_id: int
+) -> GraspCandidate | None:
     """The candidate at pixel ``(u, v)`` and ``angle_rad`` on ``body_id``, or None when it fails a check."""
-    depth, K = frame.depth_m, frame.K
+    depth, K = view.depth, view.K
     closing_px = (math.cos(angle_rad), -math.sin(angle_rad))
     radius_m = _reach_radius_m(config)
     tip_m = config.grasp_depth_below_surface_m + FINGERTIP_BEYOND_GRASP_M
@@ -286,8 +302,8 @@ def _fit_candidate(frame: Frame, table_id: int, config: LabelConfig, u: float, v
         surface_m = robust_depth_m(depth, u, v, config.depth_radius_px)
         if not math.isfinite(surface_m):
             return None
-        points, bodies = _window_points(depth, K, u, v, surface_m, radius_m, frame.segmentation)
-        grasp = _GraspFrame.of(points, _surface_point(K, u, v, surface_m), angle_rad)
+        points, bodies = view.window(u, v, surface_m, radius_m)
+        grasp = _GraspFrame.of(points, view.surface_point(u, v, surface_m), angle_rad)
         slab = _slab(grasp, config)
         own = (bodies == body_id) & slab & (grasp.below < tip_m)
         if int(own.sum()) < _MIN_SLAB_POINTS:
@@ -350,8 +366,7 @@ def sample_candidates(
     Objects covering fewer than ``min_object_pixels`` pixels are skipped. The order is by object,
     then centre, then angle.
     """
-    if not np.any(np.isfinite(frame.depth_m)):
-        raise InputError("the frame has no valid depth")
+    view = _DepthView(frame.depth_m, frame.K, frame.segmentation)
     angles = config.angles_rad
     kernel = np.ones((2 * config.centre_erosion_px + 1,) * 2, dtype=np.uint8)
     candidates: list[GraspCandidate] = []
@@ -367,7 +382,7 @@ def sample_candidates(
             for angle in angles:
                 proposed += 1
                 candidate = _fit_candidate(
-                    frame, table_id, config, float(columns[pick]), float(rows[pick]), float(angle), body_id
+                    view, table_id, config, float(columns[pick]), float(rows[pick]), float(angle), body_id
                 )
                 if candidate is not None:
                     candidates.append(candidate)
@@ -405,11 +420,12 @@ def verify_candidates(
     this frame, the pose the detector would send.
     """
     index_of = {body: index for index, body in enumerate(body_ids)}
+    view = _DepthView(frame.depth_m, frame.K)
     results: list[VerifiedCandidate] = []
     for candidate in candidates:
         if candidate.body_id not in index_of:
             raise InputError(f"candidate on body {candidate.body_id}, which is not in the hand's scene {body_ids}")
-        located = rectangle_grasp_pose(candidate.rectangle, frame.depth_m, frame.K, frame.T_base_camera, config)
+        located = _pose_in_view(view, candidate.rectangle, frame.T_base_camera, config)
         if located is None:
             continue
         T_base_grasp, opening_m = located

@@ -50,7 +50,7 @@ from grasp_sim_bridge.report import SCENES, PickRecord, Scene, TrialRecord, form
 __all__ = [
     "REQUIRED_DISCOVERY_RANGE",
     "ChildProcesses",
-    "StartupError",
+    "NodeProcessError",
     "TrialOptions",
     "TrialRunner",
     "main",
@@ -67,6 +67,8 @@ RESET_SERVICE = "/reset_scene"
 PICK_SERVICE = "/executor/pick"
 GRASPS_TOPIC = "/grasps"
 RESET_TIMEOUT_S = 60.0
+SELF_EXIT_GRACE_S = 5.0
+"""After a Ctrl-C, which a terminal sends to every node too, the nodes get this long to stop on their own."""
 STOP_GRACE_S = 10.0
 TERM_GRACE_S = 5.0
 SHM_CLEAN_TIMEOUT_S = 30.0
@@ -82,8 +84,8 @@ _PARAM_PATTERN = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*:=.*")
 _PR_SET_PDEATHSIG = 1
 
 
-class StartupError(RuntimeError):
-    """A child process could not be started or did not come up; the message names it and why."""
+class NodeProcessError(RuntimeError):
+    """A node could not be started, did not come up, or exited during the run; the message names it and why."""
 
 
 @dataclass(frozen=True)
@@ -248,16 +250,16 @@ class ChildProcesses:
             )
         except OSError as err:
             log.close()
-            raise StartupError(f"cannot start {name} ({' '.join(command)}): {err}") from err
+            raise NodeProcessError(f"cannot start {name} ({' '.join(command)}): {err}") from err
         self.children.append(_Child(name, process, log_path, log))
         _LOG.info("started %s (pid %d), output in %s", name, process.pid, log_path)
 
     def check(self) -> None:
-        """Raise :class:`StartupError` naming the first child that has exited, with its last lines."""
+        """Raise :class:`NodeProcessError` naming the first child that has exited, with its last lines."""
         for child in self.children:
             status = child.process.poll()
             if status is not None:
-                raise StartupError(f"{child.name} exited with status {status}:\n{self.tail(child.name)}")
+                raise NodeProcessError(f"{child.name} exited with status {status}:\n{self.tail(child.name)}")
 
     def tail(self, name: str, lines: int = LOG_TAIL_LINES) -> str:
         """The last lines a child wrote."""
@@ -268,9 +270,18 @@ class ChildProcesses:
                 return "\n".join(f"  {name}| {line}" for line in text[-lines:])
         return ""
 
-    def stop(self) -> None:
-        """SIGINT every child, SIGTERM what is left after a grace period, then SIGKILL; clean shared memory."""
+    def stop(self, signalled: bool = False) -> None:
+        """SIGINT every child, SIGTERM what is left after a grace period, then SIGKILL; clean shared memory.
+
+        ``signalled``: the children may have had a SIGINT already (Ctrl-C in a terminal reaches the
+        whole process group), so they first get ``SELF_EXIT_GRACE_S`` to finish their clean-up.
+        """
         alive = [c for c in self.children if c.process.poll() is None]
+        if signalled:
+            deadline = time.monotonic() + SELF_EXIT_GRACE_S
+            while alive and time.monotonic() < deadline:
+                time.sleep(POLL_PERIOD_S / 5)
+                alive = [c for c in alive if c.process.poll() is None]
         for stage_signal, grace_s in ((signal.SIGINT, STOP_GRACE_S), (signal.SIGTERM, TERM_GRACE_S)):
             for child in alive:
                 child.process.send_signal(stage_signal)
@@ -335,7 +346,7 @@ class TrialRunner(Node):
             while not ready():
                 self._children.check()
                 if time.monotonic() > deadline:
-                    raise StartupError(f"no {what} within {self._options.startup_timeout_s:.0f} s")
+                    raise NodeProcessError(f"no {what} within {self._options.startup_timeout_s:.0f} s")
                 time.sleep(POLL_PERIOD_S)
 
     def _call(self, client: Client, request: Any, timeout_s: float) -> Any:
@@ -376,8 +387,16 @@ class TrialRunner(Node):
         return TrialRecord(index, seed, options.scene, objects, picks, time.monotonic() - started)
 
 
+class _Interrupted(KeyboardInterrupt):
+    """Raised by the handlers of SIGINT, SIGTERM and SIGHUP; remembers which one arrived."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"signal {signal.Signals(signum).name}")
+        self.signum = signum
+
+
 def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
-    raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+    raise _Interrupted(signum)
 
 
 def _child_env(options: TrialOptions, log_dir: Path) -> tuple[dict[str, str], int]:
@@ -447,22 +466,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         "%d %s trial(s), seed %d, %s split, weights %s, ROS domain %d, logs in %s",
         options.trials, options.scene, options.seed, options.split, options.weights or "(shipped)", domain_id, log_dir,
     )  # fmt: skip
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+    # Installed explicitly: a shell starting this in the background leaves SIGINT ignored otherwise.
+    for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(stop_signal, _raise_interrupt)
     wall_started = time.monotonic()
     status = EXIT_OK
+    signalled = False
     progress = _Progress()
     children = ChildProcesses(env, log_dir)
     try:
         _run(options, children, domain_id, progress)
-    except StartupError as err:
+    except NodeProcessError as err:
         _LOG.error("%s", err)
         status = EXIT_FAILED
-    except KeyboardInterrupt:
-        _LOG.warning("interrupted: every node was stopped")
+    except KeyboardInterrupt as err:
         status = EXIT_INTERRUPTED
+        signalled = getattr(err, "signum", signal.SIGINT) == signal.SIGINT
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        children.stop()
+        for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(stop_signal, signal.SIG_IGN)
+        children.stop(signalled)
+        if status == EXIT_INTERRUPTED:
+            _LOG.warning("interrupted: every node was stopped")
     summary = summarize(progress.trials, options.scene)
     _write(format_report(summary))
     _write(f"nodes up in {progress.startup_s:.1f} s; node output in {log_dir}")

@@ -40,7 +40,7 @@ def _grasp_at(x_m: float, y_m: float, z_m: float, angle_rad: float = 0.0) -> np.
 
 
 def test_fingertips_reach_just_under_a_centimetre_beyond_the_grasp_point() -> None:
-    assert FINGERTIP_BEYOND_GRASP_M == pytest.approx(0.00885, abs=1e-4)
+    assert pytest.approx(0.00885, abs=1e-4) == FINGERTIP_BEYOND_GRASP_M
 
 
 def test_urdf_has_the_hand_and_two_opposed_prismatic_fingers() -> None:

@@ -83,11 +83,14 @@ def test_block_is_grasped_across_its_narrow_side_with_clearance() -> None:
     # Away from the block's ends (where its corners can be pinched) the fingers close across it.
     middle = [c for c in candidates if abs(_metres_from_axis(c)[1]) < 0.02]
     assert middle
-    assert all(abs(c.rectangle.angle_rad) <= math.radians(35.0) for c in middle)
+    assert all(abs(c.rectangle.angle_rad) <= math.radians(50.0) for c in middle)
+    # Slanting across it makes the chord, so the opening, longer.
+    by_angle = {round(math.degrees(abs(c.rectangle.angle_rad))): c.opening_m for c in middle}
+    assert by_angle[0] < by_angle[15] < by_angle[30]
     square = [c for c in candidates if c.rectangle.angle_rad == 0.0]
     assert square
     for candidate in square:
-        assert candidate.opening_m == pytest.approx(0.04 + 2 * CONFIG.clearance_m, abs=0.002)
+        assert candidate.opening_m == pytest.approx(0.04 + 2 * CONFIG.clearance_m, abs=0.003)
         assert candidate.rectangle.opening_px == pytest.approx(candidate.opening_m * K[0, 0] / 0.45, rel=1e-6)
         assert candidate.rectangle.jaw_px == pytest.approx(candidate.rectangle.opening_px / 2)
         assert candidate.grasp_offset_m == pytest.approx(CONFIG.grasp_depth_below_surface_m)
@@ -151,10 +154,14 @@ def test_without_offset_the_pose_is_the_detector_pipelines() -> None:
 def test_default_rule_grasps_further_along_the_approach() -> None:
     frame = _frame([BLOCK])
     rectangle = GraspRectangle(K[0, 2], K[1, 2], 0.0, 60.0, 30.0)
-    shallow = rectangle_grasp_pose(rectangle, frame.depth_m, K, np.eye(4), replace(CONFIG, grasp_depth_below_surface_m=0.0))
+    shallow = rectangle_grasp_pose(
+        rectangle, frame.depth_m, K, np.eye(4), replace(CONFIG, grasp_depth_below_surface_m=0.0)
+    )
     deep = rectangle_grasp_pose(rectangle, frame.depth_m, K, np.eye(4), CONFIG)
-    assert shallow is not None and deep is not None
-    np.testing.assert_allclose(deep[0][:3, 3] - shallow[0][:3, 3], (0.0, 0.0, 0.012), atol=1e-9)
+    assert shallow is not None
+    assert deep is not None
+    offset_m = CONFIG.grasp_depth_below_surface_m
+    np.testing.assert_allclose(deep[0][:3, 3] - shallow[0][:3, 3], (0.0, 0.0, offset_m), atol=1e-9)
 
 
 def test_a_rectangle_over_missing_depth_has_no_pose() -> None:

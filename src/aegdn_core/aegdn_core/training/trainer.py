@@ -50,7 +50,7 @@ from aegdn_core.evaluation import evaluate, threshold_key
 from aegdn_core.geometry import JACCARD_THRESHOLDS
 from aegdn_core.loss import LossConfig, LossTerms, aegdn_loss
 from aegdn_core.model import AEGDN, Modality, ModelConfig, build_model
-from aegdn_core.pipeline import DetectorConfig
+from aegdn_core.pipeline import CROP_METADATA_KEY, DetectorConfig
 from aegdn_core.training.data import SPLIT_KINDS, GraspTrainingData, SplitKind, TrainingBatch, collate, split_indices
 
 __all__ = [
@@ -460,6 +460,7 @@ def _checkpoint_metadata(
 ) -> dict[str, str]:
     return {
         "train_config": config.to_json(),
+        CROP_METADATA_KEY: str(config.crop_size_px),
         "epoch": str(progress.epoch),
         "step": str(progress.step),
         "accuracy": json.dumps(dict(accuracy), sort_keys=True),

@@ -1,0 +1,178 @@
+"""The recorder as a user runs it (``ros2 run aegdn_ros record``): this test publishes, the bag is checked after."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import QosReliability
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import Header
+
+from aegdn_ros.bag_io import (
+    CAMERA_INFO_TOPIC,
+    CAMERA_TOPICS,
+    COLOR_TOPIC,
+    DEPTH_TOPIC,
+    DETECTION_TOPICS,
+    HAND_POSE_TOPIC,
+    BagReader,
+    bag_info,
+)
+from aegdn_ros.conversions import array_to_image, color_to_rgb, ns_to_time, time_to_ns
+from aegdn_ros.record import parse_args
+
+PUBLISH_PERIOD_S = 0.05
+RECORD_S = 1.0
+RUN_TIMEOUT_S = 60.0
+SIM_TIME_START_NS = 42_000_000_000
+IMAGE = np.arange(24 * 32 * 3, dtype=np.uint8).reshape(24, 32, 3)
+
+
+class Publisher:
+    """This test's node: colour (reliable), camera info (best effort), hand pose and /clock at 20 Hz."""
+
+    def __init__(self, context: Context) -> None:
+        self.node = Node("record_test_publisher", context=context)
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+        self._color = self.node.create_publisher(Image, COLOR_TOPIC, reliable)
+        self._info = self.node.create_publisher(CameraInfo, CAMERA_INFO_TOPIC, best_effort)
+        self._hand = self.node.create_publisher(PoseStamped, HAND_POSE_TOPIC, reliable)
+        self._clock = self.node.create_publisher(Clock, "/clock", reliable)
+        self._sim_ns = SIM_TIME_START_NS
+        self.node.create_timer(PUBLISH_PERIOD_S, self._tick)
+        self._executor = SingleThreadedExecutor(context=context)
+        self._executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._executor.spin, daemon=True)
+        self._thread.start()
+
+    def _tick(self) -> None:
+        self._sim_ns += round(PUBLISH_PERIOD_S * 1e9)
+        self._clock.publish(Clock(clock=ns_to_time(self._sim_ns)))
+        header = Header(stamp=ns_to_time(self._sim_ns), frame_id="camera")
+        self._hand.publish(PoseStamped(header=header))
+        self._info.publish(CameraInfo(header=header, width=32, height=24))
+        self._color.publish(array_to_image(IMAGE, "rgb8", header))
+
+    def close(self) -> None:
+        self._executor.shutdown()
+        self.node.destroy_node()
+        self._thread.join(timeout=5.0)
+
+
+@pytest.fixture(scope="module")
+def publisher() -> Iterator[Publisher]:
+    context = Context()
+    rclpy.init(context=context)
+    node = Publisher(context)
+    yield node
+    node.close()
+    rclpy.shutdown(context=context)
+
+
+def _record(*args: str) -> subprocess.CompletedProcess:
+    command = ["ros2", "run", "aegdn_ros", "record", *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, check=False)
+
+
+def test_the_default_topics_are_the_bridges_camera_topics() -> None:
+    options = parse_args(["-o", "bag"])
+    assert options.topics == CAMERA_TOPICS
+    assert (options.storage, options.compression, options.duration_s) == ("mcap", "message", None)
+
+
+def test_with_detections_adds_the_detector_outputs() -> None:
+    assert parse_args(["-o", "bag", "--with-detections"]).topics == CAMERA_TOPICS + DETECTION_TOPICS
+
+
+@pytest.mark.parametrize("bad", [["-o", "b", "--duration", "0"], ["-o", "b", "--custom-data", "novalue"], []])
+def test_unusable_options_are_refused(bad: list[str]) -> None:
+    with pytest.raises(SystemExit):
+        parse_args(bad)
+
+
+def test_a_recording_holds_every_published_topic_with_its_type_and_qos(publisher: Publisher, tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    result = _record("-o", str(bag), "--duration", str(RECORD_S), "--custom-data", "scene=test")
+    assert result.returncode == 0, result.stderr
+    info = bag_info(bag)
+    assert (info.version, info.storage, info.compression_format) == (9, "mcap", "zstd")
+    assert info.custom_data == {"scene": "test"}
+    assert set(info.topics) == {COLOR_TOPIC, CAMERA_INFO_TOPIC, HAND_POSE_TOPIC}
+    expected = 0.5 * RECORD_S / PUBLISH_PERIOD_S
+    assert all(summary.count >= expected for summary in info.topics.values()), info.topics
+    assert info.topics[COLOR_TOPIC].msgtype == "sensor_msgs/msg/Image"
+    assert info.topics[COLOR_TOPIC].offered_qos[0].reliability == QosReliability.RELIABLE
+    assert info.topics[CAMERA_INFO_TOPIC].offered_qos[0].reliability == QosReliability.BEST_EFFORT
+    assert f"no publisher ever appeared on {DEPTH_TOPIC}" in result.stderr
+    with BagReader(bag) as reader:
+        first = reader.decode(next(reader.messages([COLOR_TOPIC])))
+    np.testing.assert_array_equal(color_to_rgb(first), IMAGE)
+
+
+def test_sqlite3_storage_is_recorded_on_request(publisher: Publisher, tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    result = _record("-o", str(bag), "--duration", "0.5", "--storage", "sqlite3", "--topics", HAND_POSE_TOPIC)
+    assert result.returncode == 0, result.stderr
+    info = bag_info(bag)
+    assert info.storage == "sqlite3"
+    assert list(info.topics) == [HAND_POSE_TOPIC]
+
+
+def test_with_sim_time_messages_are_stored_at_their_clock_time(publisher: Publisher, tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    result = _record("-o", str(bag), "--duration", "0.5", "--use-sim-time", "--topics", HAND_POSE_TOPIC)
+    assert result.returncode == 0, result.stderr
+    with BagReader(bag) as reader:
+        pairs = [(m.timestamp_ns, time_to_ns(reader.decode(m).header.stamp)) for m in reader.messages()]
+    assert pairs
+    for bag_ns, stamp_ns in pairs:
+        assert SIM_TIME_START_NS < bag_ns < SIM_TIME_START_NS + 600 * 1_000_000_000
+        assert abs(bag_ns - stamp_ns) <= 2 * PUBLISH_PERIOD_S * 1e9  # received within a tick of being sent
+
+
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM])
+def test_a_stopped_recording_still_closes_its_bag(publisher: Publisher, tmp_path: Path, stop: signal.Signals) -> None:
+    bag = tmp_path / "bag"
+    command = ["ros2", "run", "aegdn_ros", "record", "-o", str(bag), "--topics", HAND_POSE_TOPIC]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    assert process.stderr is not None
+    reader = threading.Thread(target=lambda: lines.extend(process.stderr), daemon=True)  # type: ignore[arg-type]
+    reader.start()
+    try:
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while not any(f"recording {HAND_POSE_TOPIC} (" in line for line in lines) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(5 * PUBLISH_PERIOD_S)
+        process.send_signal(stop)
+        process.wait(timeout=RUN_TIMEOUT_S)
+        reader.join(timeout=RUN_TIMEOUT_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    stderr = "".join(lines)
+    assert process.returncode == 0, stderr
+    assert bag_info(bag).topics[HAND_POSE_TOPIC].count > 0
+
+
+def test_an_existing_bag_is_never_overwritten(tmp_path: Path) -> None:
+    (tmp_path / "bag").mkdir()
+    result = _record("-o", str(tmp_path / "bag"), "--duration", "0.5")
+    assert result.returncode == 2
+    assert "cannot create bag" in result.stderr

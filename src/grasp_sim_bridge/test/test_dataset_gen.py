@@ -1,0 +1,276 @@
+"""The synthetic dataset generator: planning, the Jacquard files it writes, resuming, the card, the command."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aegdn_core.datasets.jacquard import JacquardDataset
+from aegdn_core.datasets.sample import read_depth_tiff
+from aegdn_core.errors import DatasetError, InputError
+from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
+from grasp_sim_bridge.config import SimConfig
+from grasp_sim_bridge.dataset_gen import (
+    CARD_NAME,
+    LEDGER_DIR,
+    PARTIAL_PREFIX,
+    GeneratorConfig,
+    SceneGenerator,
+    _check_settings,
+    _run_in_worker,
+    _write_image,
+    build_card,
+    generate_dataset,
+    main,
+    plan_scene,
+    read_ledger,
+    view_hand_pose,
+)
+from grasp_sim_bridge.labelling import LabelConfig
+from grasp_sim_bridge.objects import objects_for_split
+from grasp_sim_bridge.world import observation_hand_pose
+
+# Tiny runs: few candidates, few trials, so a scene takes about a second.
+TINY = GeneratorConfig(scenes=2, seed=7, label=LabelConfig(centres_per_object=2, max_trials_per_scene=3))
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[int, dict]]:
+    out = tmp_path_factory.mktemp("synthetic")
+    ledger = generate_dataset(TINY, out, workers=1, progress=False)
+    return out, ledger
+
+
+def test_plan_depends_only_on_the_settings_and_the_index() -> None:
+    assert plan_scene(TINY, 5) == plan_scene(replace(TINY, scenes=900), 5)
+    assert plan_scene(TINY, 5) != plan_scene(TINY, 6)
+    assert plan_scene(TINY, 5).seed == TINY.seed + 5
+
+
+def test_primary_objects_visit_every_object_once_before_repeating() -> None:
+    pool = objects_for_split("train")
+    primaries = [plan_scene(TINY, index).object_id for index in range(len(pool))]
+    assert sorted(primaries) == sorted(spec.name for spec in pool)
+
+
+def test_about_a_quarter_of_scenes_are_clutter_of_two_to_four_distinct_objects() -> None:
+    plans = [plan_scene(TINY, index) for index in range(400)]
+    sizes = Counter(len(plan.objects) for plan in plans)
+    assert set(sizes) == {1, 2, 3, 4}
+    assert 0.18 < 1 - sizes[1] / 400 < 0.32
+    assert all(len(set(plan.objects)) == len(plan.objects) for plan in plans)
+
+
+def test_test_split_scenes_use_only_held_out_objects() -> None:
+    held_out = {spec.name for spec in objects_for_split("test")}
+    config = replace(TINY, split="test", seed=100000)
+    assert all(set(plan_scene(config, index).objects) <= held_out for index in range(200))
+
+
+def test_view_pose_moves_and_turns_the_camera_by_the_plan() -> None:
+    sim = SimConfig()
+    plan = replace(plan_scene(TINY, 0), camera_offset_m=(0.01, -0.02, 0.03), camera_yaw_rad=math.radians(10.0))
+    nominal = observation_hand_pose(sim) @ T_HAND_CAMERA
+    camera = view_hand_pose(sim, plan) @ T_HAND_CAMERA
+    np.testing.assert_allclose(camera[:3, 3] - nominal[:3, 3], (0.01, -0.02, 0.03), atol=1e-12)
+    np.testing.assert_allclose(camera[:3, 2], nominal[:3, 2], atol=1e-12)
+    cos_yaw = float(camera[:3, 0] @ nominal[:3, 0])
+    assert math.degrees(math.acos(cos_yaw)) == pytest.approx(10.0)
+
+
+def test_the_jacquard_reader_loads_the_written_set(tiny_set: tuple[Path, dict[int, dict]]) -> None:
+    out, ledger = tiny_set
+    written = [entry for entry in ledger.values() if entry["written"]]
+    assert len(written) == TINY.scenes
+    dataset = JacquardDataset(out)
+    assert len(dataset) == TINY.scenes
+    for index, (sample_id, object_id) in enumerate(zip(dataset.sample_ids, dataset.object_ids, strict=True)):
+        entry = next(e for e in written if f"{e['view_id']}_{e['object_id']}" == sample_id)
+        assert object_id == entry["object_id"] == entry["objects"][0]
+        sample = dataset.load(index)
+        assert sample.rgb.shape == (480, 640, 3)
+        assert len(sample.rectangles) == entry["candidates_verified"] > 0
+        assert all(
+            rect.opening_px > 0.0 and rect.jaw_px == pytest.approx(rect.opening_px / 2, abs=1e-4)
+            for rect in sample.rectangles
+        )
+        mask_path = out / object_id / f"{sample_id}_mask.png"
+        assert mask_path.is_file()
+
+
+def test_depth_reads_back_as_written_with_the_same_invalid_pixels(tiny_set: tuple[Path, dict[int, dict]]) -> None:
+    out, _ = tiny_set
+    perfect = JacquardDataset(out).load(0).depth_m
+    stereo = JacquardDataset(out, depth="stereo").load(0).depth_m
+    assert perfect.dtype == np.float32
+    assert np.all(np.isfinite(perfect) == np.isfinite(stereo))
+    valid = np.isfinite(perfect)
+    assert 0.4 < float(np.median(perfect[valid])) < 0.6
+    noise_m = stereo[valid] - perfect[valid]
+    assert 0.0002 < float(np.std(noise_m)) < 0.003
+    assert np.allclose(np.round(stereo[valid] / 0.001) * 0.001, stereo[valid], atol=1e-6)
+
+
+def test_regenerating_a_scene_after_another_gives_identical_files(
+    tiny_set: tuple[Path, dict[int, dict]], tmp_path: Path
+) -> None:
+    out, ledger = tiny_set
+    entry = next(e for e in ledger.values() if e["written"] and e["index"] > 0)
+    stem = f"{entry['view_id']}_{entry['object_id']}"
+    # A fresh generator that made nothing else first, as another worker would.
+    again = SceneGenerator(TINY, tmp_path).generate(entry["index"])
+    assert again["candidates_verified"] == entry["candidates_verified"]
+    for suffix in ("_grasps.txt", "_perfect_depth.tiff", "_RGB.png"):
+        original = (out / entry["object_id"] / f"{stem}{suffix}").read_bytes()
+        assert (tmp_path / entry["object_id"] / f"{stem}{suffix}").read_bytes() == original
+
+
+def test_resume_skips_complete_scenes_and_clears_partial_files(tmp_path: Path) -> None:
+    first = generate_dataset(replace(TINY, scenes=1), tmp_path, progress=False)
+    entry_path = tmp_path / LEDGER_DIR / f"{min(first):06d}.json"
+    stamp = entry_path.stat().st_mtime_ns
+    stray = tmp_path / first[min(first)]["object_id"] / f"{PARTIAL_PREFIX}000009_x_RGB.png"
+    stray.write_bytes(b"half a scene")
+    resumed = generate_dataset(replace(TINY, scenes=2), tmp_path, resume=True, progress=False)
+    assert sum(entry["written"] for entry in resumed.values()) == 2
+    assert entry_path.stat().st_mtime_ns == stamp
+    assert not stray.exists()
+
+
+def test_an_existing_set_is_not_overwritten_without_resume(tiny_set: tuple[Path, dict[int, dict]]) -> None:
+    out, _ = tiny_set
+    with pytest.raises(DatasetError, match="pass --resume"):
+        generate_dataset(TINY, out, progress=False)
+
+
+def test_resuming_with_other_settings_is_refused(tiny_set: tuple[Path, dict[int, dict]]) -> None:
+    out, _ = tiny_set
+    with pytest.raises(DatasetError, match=r"settings differ in \['seed'\]"):
+        generate_dataset(replace(TINY, seed=8), out, resume=True, progress=False)
+
+
+def test_card_counts_scenes_grasps_and_the_object_split(tiny_set: tuple[Path, dict[int, dict]]) -> None:
+    _, ledger = tiny_set
+    card = build_card(TINY, ledger)
+    counts = card["counts"]
+    assert counts["scenes"] == 2
+    assert counts["grasps"] == sum(entry["candidates_verified"] for entry in ledger.values())
+    assert counts["candidates_tried"] <= 2 * TINY.label.max_trials_per_scene
+    split = card["object_split"]
+    assert split["split"] == "train"
+    assert set(split["objects_used"]).isdisjoint(split["held_out_objects_never_used"])
+    assert "duck_vhacd" in split["held_out_objects_never_used"]
+    assert card["settings"]["seed"] == TINY.seed
+
+
+def test_card_refuses_a_set_that_shows_a_held_out_object(tiny_set: tuple[Path, dict[int, dict]]) -> None:
+    _, ledger = tiny_set
+    tainted = {index: dict(entry) for index, entry in ledger.items()}
+    first = min(index for index, entry in tainted.items() if entry["written"])
+    tainted[first]["objects"] = [*tainted[first]["objects"], "duck_vhacd"]
+    with pytest.raises(DatasetError, match="objects of the test split appear"):
+        build_card(TINY, tainted)
+
+
+def test_ledger_entries_that_cannot_be_read_are_reported(tmp_path: Path) -> None:
+    (tmp_path / LEDGER_DIR).mkdir()
+    (tmp_path / LEDGER_DIR / "000000.json").write_text("{not json", encoding="utf-8")
+    with pytest.raises(DatasetError, match="cannot read ledger entry"):
+        read_ledger(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"scenes": 0}, "scenes must be >= 1"),
+        ({"clutter_fraction": 1.5}, "clutter_fraction"),
+        ({"clutter_objects": (1, 3)}, "clutter_objects"),
+        ({"depth_noise_std_m": (0.002, 0.001)}, "depth_noise_std_m"),
+        ({"camera_yaw_jitter_deg": -1.0}, "camera jitters"),
+    ],
+)
+def test_invalid_generator_settings_are_refused(kwargs: dict, match: str) -> None:
+    with pytest.raises(InputError, match=match):
+        replace(TINY, **kwargs)
+
+
+def test_a_negative_scene_index_is_refused() -> None:
+    with pytest.raises(InputError, match="scene index must be >= 0"):
+        plan_scene(TINY, -1)
+
+
+def test_command_writes_a_set_and_its_card_with_the_full_arm_check(tmp_path: Path) -> None:
+    arguments = [
+        "--out",
+        str(tmp_path),
+        "--scenes",
+        "1",
+        "--workers",
+        "1",
+        "--seed",
+        "3",
+        "--trials-per-scene",
+        "3",
+        "--check-labels",
+        "1",
+        "--no-progress",
+        "--log-level",
+        "WARNING",
+    ]
+    assert main(arguments) == 0
+    card = json.loads((tmp_path / CARD_NAME).read_text(encoding="utf-8"))
+    assert card["counts"]["scenes"] == 1
+    assert card["split"] == "train"
+    assert card["label_check"]["labels_tried"] == 1
+    assert card["label_check"]["depth_reproduction_max_abs_m"] == 0.0
+    assert "--scenes 1" in card["command"]
+    assert read_depth_tiff(next(tmp_path.rglob("*_perfect_depth.tiff"))).shape == (480, 640)
+    # Running it again without --resume is an error, reported as exit status 2.
+    assert main(arguments) == 2
+
+
+@pytest.mark.slow
+def test_two_worker_processes_write_the_same_set_as_one(tiny_set: tuple[Path, dict[int, dict]], tmp_path: Path) -> None:
+    out, ledger = tiny_set
+    generate_dataset(TINY, tmp_path, workers=2, progress=False)
+    for entry in (e for e in ledger.values() if e["written"]):
+        stem = f"{entry['view_id']}_{entry['object_id']}"
+        for suffix in ("_grasps.txt", "_perfect_depth.tiff"):
+            assert (tmp_path / entry["object_id"] / f"{stem}{suffix}").read_bytes() == (
+                out / entry["object_id"] / f"{stem}{suffix}"
+            ).read_bytes()
+
+
+def test_ledger_entries_without_their_settings_file_are_not_mixed_into(tmp_path: Path) -> None:
+    (tmp_path / LEDGER_DIR).mkdir()
+    (tmp_path / LEDGER_DIR / "000000.json").write_text('{"index": 0, "written": false}', encoding="utf-8")
+    with pytest.raises(DatasetError, match="refusing to mix sets"):
+        generate_dataset(TINY, tmp_path, resume=True, progress=False)
+
+
+def test_an_image_that_cannot_be_written_is_reported(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="cannot write"):
+        _write_image(tmp_path / "missing_folder" / "x_RGB.png", np.zeros((4, 4), dtype=np.uint8))
+
+
+def test_worker_function_refuses_to_run_before_its_initialiser() -> None:
+    with pytest.raises(InputError, match="before its initialiser"):
+        _run_in_worker(0)
+
+
+def test_check_only_needs_a_set_made_with_the_same_settings(
+    tiny_set: tuple[Path, dict[int, dict]], tmp_path: Path
+) -> None:
+    out, _ = tiny_set
+    with pytest.raises(DatasetError, match="no generated set"):
+        _check_settings(TINY, tmp_path)
+    with pytest.raises(DatasetError, match="settings given differ"):
+        _check_settings(replace(TINY, seed=99), out)
+    _check_settings(replace(TINY, scenes=50), out)
+    assert main(["--out", str(tmp_path), "--scenes", "1", "--check-only", "--log-level", "ERROR"]) == 2
