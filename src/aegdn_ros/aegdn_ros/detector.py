@@ -21,15 +21,12 @@ from enum import StrEnum
 from typing import Any, NamedTuple
 
 import numpy as np
-import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from numpy.typing import NDArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -65,6 +62,7 @@ from aegdn_ros.detector_params import (
 from aegdn_ros.diagnostics import Level, PipelineDiagnostics, ThrottledErrorLog
 from aegdn_ros.errors import ConversionError
 from aegdn_ros.grasp_messages import best_grasp_pose, detection_to_grasp_array, grasp_markers
+from aegdn_ros.node_runner import run_node
 from aegdn_ros.sync import ApproximatePairer, LatestSlot, Pair
 
 __all__ = [
@@ -97,8 +95,7 @@ EXECUTOR_THREADS = MAX_WAITING_REQUESTS + 3
 """Enough that waiting service calls never starve the sensor callbacks and the inference callback."""
 SHUTDOWN_WAIT_S = 5.0
 """At shutdown, how long to wait for a frame in progress to finish."""
-_EXECUTOR_DRAIN_S = 0.1
-_NS_PER_S = 1e-9
+_S_PER_NS = 1e-9
 
 
 class ProblemKind(StrEnum):
@@ -222,7 +219,7 @@ class DetectorNode(Node):
         config = config_from_values(parameter_values(self))
         self._settings = _Settings(config, load_detector(config))
         self._pairer: ApproximatePairer[Image, Image] = ApproximatePairer(
-            slop_ns=round(config.sync_slop_s / _NS_PER_S), queue_size=config.qos_depth
+            slop_ns=round(config.sync_slop_s / _S_PER_NS), queue_size=config.qos_depth
         )
         self._slot: LatestSlot[_FrameSet] = LatestSlot()
         self._last_seq = 0  # written by the sensor callbacks only (one mutually exclusive group)
@@ -320,7 +317,7 @@ class DetectorNode(Node):
             self._report(ProblemKind.HAND_POSE, f"hand pose ignored: {err}", rejected_frame=False)
             return
         with self._hand_lock:
-            self._hand_poses.add(time_to_ns(msg.header.stamp) * _NS_PER_S, T_base_hand)
+            self._hand_poses.add(time_to_ns(msg.header.stamp) * _S_PER_NS, T_base_hand)
 
     # --- inference (own mutually exclusive group) -------------------------------------------------
 
@@ -356,7 +353,7 @@ class DetectorNode(Node):
         except ConversionError as err:
             raise _FrameError(ProblemKind.DEPTH_IMAGE, str(err)) from err
         _check_frame(rgb, depth_m, frame.depth.encoding, intrinsics)
-        T_base_camera = self._camera_pose(time_to_ns(frame.color.header.stamp) * _NS_PER_S, config)
+        T_base_camera = self._camera_pose(time_to_ns(frame.color.header.stamp) * _S_PER_NS, config)
         camera_frame = frame.color.header.frame_id or CAMERA_FRAME
         try:
             detection = settings.detector.detect(
@@ -411,7 +408,7 @@ class DetectorNode(Node):
                 [c.image for c in result.detection.candidates],
             )
             self._debug_pub.publish(array_to_image(picture, "rgb8", frame.color.header))
-        stamp_age_s = (self.get_clock().now().nanoseconds - time_to_ns(frame.color.header.stamp)) * _NS_PER_S
+        stamp_age_s = (self.get_clock().now().nanoseconds - time_to_ns(frame.color.header.stamp)) * _S_PER_NS
         self._diagnostics.frame_processed(
             result.detection.inference_s, time.monotonic() - frame.arrived_s, stamp_age_s, len(result.grasps.grasps)
         )
@@ -508,7 +505,7 @@ class DetectorNode(Node):
         old = self._settings.detector
         detector = GraspDetector(old.model, old.model_config, config.detector_config(), config.device)
         self._settings = _Settings(config, detector)
-        self._pairer.slop_ns = round(config.sync_slop_s / _NS_PER_S)
+        self._pairer.slop_ns = round(config.sync_slop_s / _S_PER_NS)
         with self._hand_lock:
             self._hand_poses.tolerance_s = config.hand_pose_tolerance_s
         self._error_log.period_s = config.error_log_period_s
@@ -517,27 +514,6 @@ class DetectorNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the detector until Ctrl-C; exit status 1 with one FATAL line when its parameters are unusable."""
-    rclpy.init(args=args)
-    executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
-    node: DetectorNode | None = None
-    status = 0
-    try:
-        node = DetectorNode()
-        executor.add_node(node)
-        executor.spin()
-    except ParameterError as err:
-        get_logger(NODE_NAME).fatal(f"cannot start: {err}")
-        status = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.prepare_shutdown()
-        executor.shutdown()
-        # rclpy 7.1's Executor.shutdown does not wait for callbacks already handed to its threads; let
-        # them finish before their subscriptions are destroyed, or each prints "exception never retrieved".
-        time.sleep(_EXECUTOR_DRAIN_S)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
+    return run_node(
+        NODE_NAME, DetectorNode, (ParameterError,), EXECUTOR_THREADS, DetectorNode.prepare_shutdown, args
+    )

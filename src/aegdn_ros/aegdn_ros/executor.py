@@ -19,7 +19,6 @@ Interfaces: ``src/aegdn_ros/README_executor.md``.
 from __future__ import annotations
 
 import math
-import signal
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -33,8 +32,6 @@ from numpy.typing import NDArray
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.client import Client
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Header
@@ -47,6 +44,7 @@ from aegdn_interfaces.msg import GraspArray, GraspOutcome, PickAttempt
 from aegdn_interfaces.srv import ExecuteGrasp, GetGraspOutcome, MoveHand, PickObjects, SetGripper
 from aegdn_ros.conversions import matrix_to_pose, pose_to_matrix, time_to_ns
 from aegdn_ros.errors import ConversionError
+from aegdn_ros.node_runner import run_node
 from aegdn_ros.pick_planning import GraspTarget, PickConfig, PickPlan, check_grasp, plan_pick, select_grasp
 
 __all__ = [
@@ -595,25 +593,5 @@ class GraspExecutorNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the executor until Ctrl-C; exit status 1 with one FATAL line when its parameters are unusable."""
-    rclpy.init(args=args)
-    executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
-    node: GraspExecutorNode | None = None
-    status = 0
-    try:
-        node = GraspExecutorNode()
-        executor.add_node(node)
-        executor.spin()
-    except InputError as err:
-        get_logger(NODE_NAME).fatal(f"cannot start: {err}")
-        status = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        # A second Ctrl-C (or the trial runner's SIGINT after the terminal's) must not cut the clean-up short.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
+    return run_node(NODE_NAME, GraspExecutorNode, (InputError,), EXECUTOR_THREADS, args=args)
 

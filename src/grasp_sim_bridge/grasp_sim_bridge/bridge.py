@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import queue
-import signal
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -33,13 +32,10 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseStamped
 from numpy.typing import NDArray
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -51,6 +47,7 @@ from aegdn_interfaces.msg import GraspOutcome as GraspOutcomeMsg
 from aegdn_interfaces.srv import GetGraspOutcome, MoveHand, ResetScene, SetGripper
 from aegdn_ros.conversions import array_to_image, matrix_to_pose, ns_to_time, pose_to_matrix
 from aegdn_ros.errors import ConversionError
+from aegdn_ros.node_runner import run_node
 from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.frames import FINGERTIP_CENTRE_IN_HAND_M
 from grasp_sim_bridge.records import Frame
@@ -75,6 +72,8 @@ __all__ = [
     "main",
 ]
 
+BRIDGE_THREADS = 4
+"""Executor threads: frame publishing, /clock, and the command services run side by side."""
 NODE_NAME = "bridge"
 COLOR_TOPIC = "camera/color/image_raw"
 DEPTH_TOPIC = "camera/aligned_depth_to_color/image_raw"
@@ -624,26 +623,4 @@ class SimBridgeNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the bridge until Ctrl-C; exit status 1 with one FATAL line when its parameters are unusable."""
-    rclpy.init(args=args)
-    executor = MultiThreadedExecutor(num_threads=4)
-    node: SimBridgeNode | None = None
-    status = 0
-    try:
-        node = SimBridgeNode()
-        executor.add_node(node)
-        executor.spin()
-    except InputError as err:
-        get_logger(NODE_NAME).fatal(f"cannot start: {err}")
-        status = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        # A second Ctrl-C (or the trial runner's SIGINT after the terminal's) must not cut the clean-up short.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        if node is not None:
-            node.close()
-        executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
+    return run_node(NODE_NAME, SimBridgeNode, (InputError,), BRIDGE_THREADS, SimBridgeNode.close, args)
