@@ -12,12 +12,12 @@ kinds, each building on the one before:
 
 Precision ``fp32`` or ``bf16``. In bf16 every convolution with at least
 ``BF16_MIN_CHANNELS`` input and output channels (the dense block, the inner encoder and decoder
-layers, the merged heads: almost all multiply-accumulates) runs in bfloat16, on the CPU's AMX or
-AVX512-BF16 units, with float32 in and out; the input convolution (4 channels), the attention
-modules and every elementwise operation stay float32. Measured on seeded networks, running
-those in bf16 as well loses the top-1 grasp on a few per cent of scenes (the attention's
-sigmoid gates and the 4-channel input layer amplify rounding), while this split keeps it and
-costs almost nothing. ``eager`` in bf16 is PyTorch's own autocast policy, for comparison.
+layers, the merged heads: almost all multiply-accumulates) runs in bfloat16 on the CPU's AMX or
+AVX512-BF16 units, and so do the ReLUs, BatchNorms and concatenations between them (the whole
+dense block); the input convolution (4 channels), the attention modules (means, maxima,
+sigmoids, products, sums) and the outputs stay float32. Measured on seeded networks, running
+those in bf16 as well (PyTorch's autocast, the ``eager`` bf16 backend) loses the top-1 grasp on
+a few per cent of scenes, while this split keeps it and is almost as fast.
 
 Where a feature is missing, :func:`make_backend` falls back and logs why: bf16 without hardware
 support runs fp32; a ``torch.compile`` that cannot compile (no C++ compiler, no Triton, any
@@ -35,9 +35,10 @@ from dataclasses import dataclass
 from typing import Literal, Protocol, get_args, runtime_checkable
 
 import torch
-from torch import Tensor, nn
+import torch.nn.functional as F  # noqa: N812 - the universal alias
+from torch import Tensor, fx, nn
 
-from aegdn_core.fusion import fold_batchnorm, optimize_for_inference
+from aegdn_core.fusion import SubPixelConvTranspose2d, fold_batchnorm, optimize_for_inference
 
 __all__ = [
     "BACKENDS",
@@ -202,29 +203,69 @@ class ModelBackend:
         return f"ModelBackend({self.name!r} on {self.device}{reason})"
 
 
-class _Bfloat16Conv(nn.Module):
-    """A convolution computed in bfloat16 between float32 tensors (weights stored in bf16 once)."""
-
-    def __init__(self, conv: nn.Conv2d) -> None:
-        super().__init__()
-        self.conv = copy.deepcopy(conv).to(torch.bfloat16)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.conv(x.to(torch.bfloat16)).to(x.dtype)
+# Operations that may stay in bf16 when all their inputs are bf16: they only move, clip or
+# rescale values per channel. Everything else (means, maxima, sigmoids, products and sums: the
+# attention) computes in float32, so bf16 values are widened before it.
+_BF16_PASSTHROUGH_MODULES = (nn.ReLU, nn.BatchNorm2d)
+_BF16_PASSTHROUGH_FUNCTIONS = frozenset({torch.cat, torch.narrow, torch.relu, F.relu, F.pixel_shuffle})
 
 
-def _bf16_convolutions(module: nn.Module) -> nn.Module:
-    """``module`` (already a private copy) with its wide convolutions switched to bf16, in place."""
-    wide = [
-        name
-        for name, layer in module.named_modules()
-        if isinstance(layer, nn.Conv2d)
-        and layer.in_channels >= BF16_MIN_CHANNELS
-        and layer.out_channels >= BF16_MIN_CHANNELS
-    ]
-    for name in wide:
-        module.set_submodule(name, _Bfloat16Conv(module.get_submodule(name)))  # type: ignore[arg-type]
-    return module
+def _is_wide(module: nn.Module) -> bool:
+    conv = module.conv if isinstance(module, SubPixelConvTranspose2d) else module
+    return (
+        isinstance(conv, nn.Conv2d) and conv.in_channels >= BF16_MIN_CHANNELS and conv.out_channels >= BF16_MIN_CHANNELS
+    )
+
+
+def _bf16_regions(graph_module: fx.GraphModule) -> fx.GraphModule:
+    """``graph_module`` (a private copy) with its wide convolutions, and what lies between them, in bf16.
+
+    Walks the graph in order and decides per node: a wide convolution (see ``BF16_MIN_CHANNELS``)
+    takes bf16 input and gives bf16 output; a pass-through operation whose inputs are all bf16
+    stays bf16 (so a DenseNet block runs in bf16 from end to end); any other node gets float32
+    inputs. A cast is inserted once per value and direction, right after the value is made, and
+    the graph's outputs are float32. A module called from several nodes keeps the precision of
+    its first call. Modified in place and returned.
+    """
+    graph = graph_module.graph
+    in_bf16: set[fx.Node] = set()
+    casts: dict[tuple[fx.Node, torch.dtype], fx.Node] = {}
+    module_dtypes: dict[str, torch.dtype] = {}
+
+    def cast(value: fx.Node, dtype: torch.dtype) -> fx.Node:
+        if (value, dtype) not in casts:
+            with graph.inserting_after(value):
+                casts[value, dtype] = graph.call_method("to", (value, dtype))
+        return casts[value, dtype]
+
+    def give_inputs(node: fx.Node, bf16: bool) -> None:
+        for value in list(node.all_input_nodes):
+            if (value in in_bf16) != bf16:
+                node.replace_input_with(value, cast(value, torch.bfloat16 if bf16 else torch.float32))
+
+    def module_in_bf16(node: fx.Node, module: nn.Module, wanted: bool) -> bool:
+        decided = module_dtypes.setdefault(str(node.target), torch.bfloat16 if wanted else torch.float32)
+        if decided == torch.bfloat16:
+            module.to(torch.bfloat16)
+        return decided == torch.bfloat16
+
+    for node in list(graph.nodes):  # the casts added on the way are not visited
+        if node.op in ("placeholder", "get_attr"):
+            continue
+        inputs_bf16 = bool(node.all_input_nodes) and all(value in in_bf16 for value in node.all_input_nodes)
+        bf16 = False
+        if node.op == "call_module":
+            module = graph_module.get_submodule(str(node.target))
+            if _is_wide(module) or isinstance(module, _BF16_PASSTHROUGH_MODULES):
+                bf16 = module_in_bf16(node, module, _is_wide(module) or inputs_bf16)
+        elif node.op == "call_function":
+            bf16 = node.target in _BF16_PASSTHROUGH_FUNCTIONS and inputs_bf16
+        give_inputs(node, bf16)
+        if bf16:
+            in_bf16.add(node)
+    graph.lint()
+    graph_module.recompile()
+    return graph_module
 
 
 def _example_shape(model: nn.Module, example_shape: tuple[int, int, int] | None) -> tuple[int, int, int]:
@@ -292,7 +333,7 @@ def make_backend(
 
     prepared = fold_batchnorm(model) if actual_backend == "folded" else optimize_for_inference(model)
     if actual_precision == "bf16":
-        prepared = _bf16_convolutions(prepared)
+        prepared = _bf16_regions(prepared)
     prepared = prepared.to(target).to(memory_format=torch.channels_last).eval()
     callable_module: Callable[[Tensor], tuple[Tensor, ...]] = prepared
     if actual_backend == "compiled":

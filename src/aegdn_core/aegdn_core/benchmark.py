@@ -22,13 +22,18 @@ maps too degenerate to compare (zero widths, quality in the tens). The result sa
 Pre- and post-processing (``prepare_input`` on a 640x480 frame, ``detect_grasps`` on the maps) are
 timed too, and the whole pipeline with eager fp32 and with the best agreeing backend. Peak memory:
 the process's peak resident set while each backend is built and checked (Linux lets us reset the
-peak in between), tracemalloc's peak for pre- and post-processing, and on CUDA the allocator's peak.
+peak in between; earlier backends stay alive, so the increase over the resident set just before
+is reported too), tracemalloc's peak for pre- and post-processing, and on CUDA the allocator's.
+
+Agreement is strict: on a scene whose two best peaks differ in quality by less than bf16's
+rounding (seen with random weights: 5e-5 apart), any reduced precision may pick the other peak.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import platform
 import resource
 import statistics
@@ -183,6 +188,9 @@ class BackendResult:
     p95_ms: float
     ratio_to_eager_fp32: float
     peak_memory_mib: float
+    """The process's peak while this backend was built and checked (earlier backends still alive)."""
+    added_memory_mib: float
+    """That peak minus what was in use just before this backend was built."""
     agreement: Agreement
 
 
@@ -331,17 +339,30 @@ def _reset_peak_memory(device: torch.device) -> bool:
     return True
 
 
+def _status_mib(field_name: str) -> float | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(f"{field_name}:"):
+                return float(line.split()[1]) / _KIB_PER_MIB
+    except OSError:
+        pass
+    return None
+
+
 def _peak_memory_mib(device: torch.device) -> float:
     """Peak since the last reset: the CUDA allocator's on a GPU, the process's resident set on a CPU."""
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated(device) / _MIB
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return float(line.split()[1]) / _KIB_PER_MIB
-    except OSError:
-        pass
-    return _process_peak_rss_mib()
+    peak = _status_mib("VmHWM")
+    return peak if peak is not None else _process_peak_rss_mib()
+
+
+def _current_memory_mib(device: torch.device) -> float:
+    """What is in use now, on the same scale as :func:`_peak_memory_mib`."""
+    if device.type == "cuda":
+        return torch.cuda.memory_allocated(device) / _MIB
+    current = _status_mib("VmRSS")
+    return current if current is not None else _process_peak_rss_mib()
 
 
 def _process_peak_rss_mib() -> float:
@@ -533,12 +554,14 @@ def _measure_network(
     built: dict[str, ModelBackend] = {}
     setups: dict[str, float] = {}
     peaks: dict[str, float] = {}
+    added: dict[str, float] = {}
     agreements: dict[str, Agreement] = {}
     reference: list[tuple[Tensor, ...]] = []
     for backend, precision in pairs:
         requested = f"{backend}-{precision}"
         progress.set_description(f"{network.name} {requested}")
         _reset_peak_memory(device)
+        before_mib = _current_memory_mib(device)
         started = time.perf_counter()
         runner = make_backend(network.model, backend, precision, device, example_shape=example_shape)  # type: ignore[arg-type]
         setups[requested] = time.perf_counter() - started
@@ -546,6 +569,7 @@ def _measure_network(
             reference = [tuple(m.cpu() for m in runner(batch)) for batch in network.inputs]
         agreements[requested] = _agreement(reference, runner, network.inputs, postprocess)
         peaks[requested] = _peak_memory_mib(device)
+        added[requested] = max(0.0, peaks[requested] - before_mib)
         built[requested] = runner
         progress.update(1)
     progress.set_description(f"{network.name} timing")
@@ -569,6 +593,7 @@ def _measure_network(
             p95_ms=_p95(times[name]),
             ratio_to_eager_fp32=statistics.median(times[name]) / eager_ms,
             peak_memory_mib=peaks[name],
+            added_memory_mib=added[name],
             agreement=agreements[name],
         )
         for name, runner in built.items()
@@ -666,6 +691,8 @@ def _environment(config: BenchmarkConfig, device: torch.device) -> dict[str, Any
         "device": str(device),
         "device_name": _device_name(device),
         "threads": config.threads,
+        # Under CPU contention OpenMP's default spinning waits cost more than anything measured here.
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
         "torch": torch.__version__,
         "python": platform.python_version(),
         "cpu_capability": features.capability,
@@ -722,7 +749,8 @@ def format_table(result: BenchmarkResult) -> str:
     """A plain-text report of ``result``: one row per network and backend, then the pipeline stages."""
     env = result.environment
     lines = [
-        f"device {env['device']} ({env['device_name']}), {env['threads']} threads, torch {env['torch']}, "
+        f"device {env['device']} ({env['device_name']}), {env['threads']} threads "
+        f"(OMP_WAIT_POLICY {env['omp_wait_policy']}), torch {env['torch']}, "
         f"AMX {'yes' if env['amx_tile'] else 'no'}, AVX512-BF16 {'yes' if env['avx512_bf16'] else 'no'}",
         f"input {result.config.input_size}x{result.config.input_size}, batch 1, median of {result.config.repeats} "
         f"after {result.config.warmup} warm-up; agreement on {result.config.scenes} synthetic scenes "
@@ -732,7 +760,7 @@ def format_table(result: BenchmarkResult) -> str:
     ]
     header = (
         f"{'network':<11} {'backend':<14} {'median ms':>9} {'p95 ms':>8} {'x eager':>7} {'top-1':>6} "
-        f"{'max |err| Q/cos/sin/w':>31} {'peak MiB':>8} {'setup s':>7}  note"
+        f"{'max |err| Q/cos/sin/w':>31} {'peak MiB':>8} {'+MiB':>5} {'setup s':>7}  note"
     )
     lines += [header, "-" * len(header)]
     for network in (result.aegdn, *result.peers):
@@ -743,7 +771,8 @@ def format_table(result: BenchmarkResult) -> str:
             lines.append(
                 f"{network.network:<11} {row.backend:<14} {row.median_ms:>9.2f} {row.p95_ms:>8.2f} "
                 f"{row.ratio_to_eager_fp32:>7.3f} {row.agreement.top1_fraction:>6.1%} "
-                f"{_errors(row.agreement.max_abs_error):>31} {row.peak_memory_mib:>8.0f} {row.setup_s:>7.1f}  {note}"
+                f"{_errors(row.agreement.max_abs_error):>31} {row.peak_memory_mib:>8.0f} {row.added_memory_mib:>5.0f} "
+                f"{row.setup_s:>7.1f}  {note}"
             )
         lines.append(
             f"{network.network:<11} best: {network.best_backend} {network.best_ms:.2f} ms = "

@@ -99,6 +99,7 @@ def _train_command(args: argparse.Namespace) -> int:
         attention=args.attention,
         input_size=args.input_size,
         hourglass=args.hourglass,
+        pose_loss_on_grasps_only=args.pose_loss_on_grasps_only,
         epochs=args.epochs,
         batch_size=args.batch_size,
         learning_rate=args.lr,
@@ -139,6 +140,11 @@ def _add_train_parser(subparsers: Any) -> None:
     parser.add_argument("--lr", type=float, default=d.learning_rate, help="Adam learning rate")
     parser.add_argument(
         "--hourglass", action=argparse.BooleanOptionalAction, default=d.hourglass, help="the hourglass GIoU loss term"
+    )
+    parser.add_argument(
+        "--pose-loss-on-grasps-only",
+        action="store_true",
+        help="angle and width MSE over labelled grasp pixels only (for sparse labels; see LossConfig)",
     )
     parser.add_argument(
         "--attention", action=argparse.BooleanOptionalAction, default=d.attention, help="spatial and channel attention"

@@ -70,9 +70,16 @@ class LossConfig:
     ``samples_per_image`` predicted grasps per image enter the GIoU term; ``width_scale_px`` is
     the opening that the width map's value 1 stands for; ``jaw_to_opening_ratio`` gives the
     predicted rectangle's jaw size from its opening (SPEC §1).
+
+    ``pose_loss_on_grasps_only`` takes the cos 2θ, sin 2θ and width MSEs over the labelled grasp
+    pixels only (the quality MSE stays over the whole map). SPEC §3 averages them over every pixel;
+    with sparse labels (our synthetic set: ~9 rectangles a scene, under 1 % of pixels) that average
+    is dominated by the background targets and drove every predicted opening to 0 and every angle
+    to 0 in our first training run, while the angle and width are only ever read at a grasp.
     """
 
     hourglass: bool = True
+    pose_loss_on_grasps_only: bool = False
     giou_weight: float = 1.0
     samples_per_image: int = 16
     width_scale_px: float = WIDTH_SCALE_PX
@@ -397,14 +404,24 @@ def aegdn_loss(
     if len(truth_rectangles) != prediction[0].shape[0]:
         raise InputError(f"{len(truth_rectangles)} truth rectangle sets for a batch of {prediction[0].shape[0]} images")
 
-    quality, cos2, sin2, width = (torch.nn.functional.mse_loss(p, t) for p, t in zip(prediction, targets, strict=True))
+    positive = targets[0].detach() > _POSITIVE_QUALITY
+    quality = torch.nn.functional.mse_loss(prediction[0], targets[0])
+    if config.pose_loss_on_grasps_only:
+        weight = positive.to(prediction[0].dtype)
+        count = weight.sum().clamp(min=1.0)
+        cos2, sin2, width = (
+            ((p - t) ** 2 * weight).sum() / count for p, t in zip(prediction[1:], targets[1:], strict=True)
+        )
+    else:
+        cos2, sin2, width = (
+            torch.nn.functional.mse_loss(p, t) for p, t in zip(prediction[1:], targets[1:], strict=True)
+        )
     total = quality + cos2 + sin2 + width
     if not config.hourglass:
         giou = prediction[0].new_zeros(())
         return LossTerms(total, quality, cos2, sin2, width, giou)
 
     truth, truth_valid = _pad_truth(truth_rectangles, prediction[0])
-    positive = targets[0].detach() > _POSITIVE_QUALITY
     pred_params, sampled = _sample_predictions(prediction, positive, config)
     sampled = sampled & truth_valid.any(dim=1, keepdim=True)
     matched = _match_truth(pred_params, truth, truth_valid)

@@ -91,12 +91,14 @@ def test_bf16_backend_agrees_with_fp32_within_the_stated_tolerance(backend: str)
 
 
 @pytest.mark.skipif(bool(bf16_support("cpu")), reason="this CPU has no fast bf16")
-def test_bf16_runs_the_wide_convolutions_in_bf16_and_the_input_layer_in_fp32() -> None:
+def test_bf16_runs_the_dense_block_in_bf16_and_the_input_layer_and_attention_in_fp32() -> None:
     model, _ = _model()
     runner = make_backend(model, "fused", "bf16")
-    dtypes = {name: m.weight.dtype for name, m in runner._module.named_modules() if isinstance(m, nn.Conv2d)}  # type: ignore[attr-defined]
-    assert dtypes["enc1.conv"] == torch.float32  # 4 input channels
-    assert dtypes["dense.layer1.conv2.conv"] == torch.bfloat16
+    modules = dict(runner._module.named_modules())  # type: ignore[attr-defined]
+    assert modules["enc1.conv"].weight.dtype == torch.float32  # 4 input channels
+    assert modules["fuse1.spatial_attention.conv"].weight.dtype == torch.float32
+    assert modules["dense.layer1.conv2"].weight.dtype == torch.bfloat16
+    assert modules["dense.layer2.norm1"].weight.dtype == torch.bfloat16  # BN after a bf16 concatenation
 
 
 @pytest.mark.skipif(bool(compile_support("cpu")), reason="torch.compile cannot run here")

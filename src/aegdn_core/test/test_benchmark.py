@@ -56,7 +56,8 @@ def test_every_network_reports_every_backend_with_its_agreement() -> None:
         assert fused.agreement.passed
         assert max(fused.agreement.max_abs_error) < 1e-3
         assert network.best_backend in {r.backend for r in network.results if r.agreement.passed}
-        assert all(r.p95_ms >= r.median_ms > 0 and r.peak_memory_mib > 0 for r in network.results)
+        assert all(r.p95_ms >= r.median_ms > 0 for r in network.results)
+        assert all(r.peak_memory_mib > 0 and r.added_memory_mib >= 0 for r in network.results)
 
 
 def test_random_weights_are_named_as_such_in_the_result() -> None:

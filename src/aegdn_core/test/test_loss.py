@@ -383,3 +383,27 @@ def test_loss_rejects_truth_rectangles_of_the_wrong_shape() -> None:
     targets, _ = _batch([[TRUTH]])
     with pytest.raises(InputError, match=r"must be \[M, 5\]"):
         aegdn_loss(targets, targets, [torch.zeros(2, 4)], LossConfig())
+
+
+def test_pose_terms_can_be_limited_to_the_labelled_grasp_pixels() -> None:
+    size = 24
+    quality_t = torch.zeros(1, 1, size, size)
+    quality_t[0, 0, 10:14, 10:14] = 1.0
+    targets = (quality_t, torch.ones(1, 1, size, size), torch.zeros(1, 1, size, size), torch.zeros(1, 1, size, size))
+    targets[3][0, 0, 10:14, 10:14] = 0.3
+    # Right on the grasp pixels, wrong everywhere else.
+    prediction = [t.clone() for t in targets]
+    prediction[1][0, 0, :5] = -1.0
+    prediction[3][0, 0, :5] = 0.9
+    truths = [torch.tensor([[11.5, 11.5, 0.0, 45.0, 22.5]])]
+    whole = aegdn_loss(prediction, targets, truths, LossConfig(hourglass=False))
+    on_grasps = aegdn_loss(prediction, targets, truths, LossConfig(hourglass=False, pose_loss_on_grasps_only=True))
+    assert whole.cos2.item() > 0.1
+    assert whole.width.item() > 0.1
+    assert on_grasps.cos2.item() == 0.0
+    assert on_grasps.width.item() == 0.0
+    assert on_grasps.quality.item() == whole.quality.item()
+    # Wrong on a grasp pixel counts, averaged over the grasp pixels only.
+    prediction[3][0, 0, 10, 10] = 1.3
+    on_grasps = aegdn_loss(prediction, targets, truths, LossConfig(hourglass=False, pose_loss_on_grasps_only=True))
+    assert on_grasps.width.item() == pytest.approx(1.0 / 16)

@@ -564,6 +564,8 @@ def build_card(
             "held_out_split": other,
             "held_out_objects_never_used": never,
         },
+        # The loader's view of the split (aegdn_core.training.data.SyntheticDataset): object id -> split.
+        "objects": {name: {"split": config.split} for name in seen},
         "object_id": (
             "folder name = the scene's primary object; clutter scenes also show other objects of the same "
             "split, listed per scene in _ledger/<view>.json ('objects', 'label_objects')"

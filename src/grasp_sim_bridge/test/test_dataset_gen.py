@@ -14,6 +14,7 @@ import pytest
 from aegdn_core.datasets.jacquard import JacquardDataset
 from aegdn_core.datasets.sample import read_depth_tiff
 from aegdn_core.errors import DatasetError, InputError
+from aegdn_core.training.data import open_dataset
 from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
 from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.dataset_gen import (
@@ -231,6 +232,11 @@ def test_command_writes_a_set_and_its_card_with_the_full_arm_check(tmp_path: Pat
     assert card["label_check"]["depth_reproduction_max_abs_m"] == 0.0
     assert "--scenes 1" in card["command"]
     assert read_depth_tiff(next(tmp_path.rglob("*_perfect_depth.tiff"))).shape == (480, 640)
+    # The training and evaluation loader opens the set through its card, with every object on the train side.
+    synthetic = open_dataset("synthetic", tmp_path)
+    assert len(synthetic) == 1
+    assert set(synthetic.objects_in_split("train")) >= set(synthetic.object_ids)
+    assert synthetic.objects_in_split("test") == ()
     # Running it again without --resume is an error, reported as exit status 2.
     assert main(arguments) == 2
 
