@@ -41,7 +41,9 @@ _HALF_PI_INSIDE_F32 = float(np.nextafter(np.float32(math.pi / 2), np.float32(0.0
 class PostprocessConfig:
     """Settings of map decoding and peak finding; defaults are those of SPEC §5.
 
-    A sigma of 0 switches that smoothing off.
+    A sigma of 0 switches that smoothing off. ``ignore_border_px`` network pixels along each edge of
+    the quality map can never hold a grasp: the outermost outputs see mostly padding, and a trained
+    network can leave spurious maxima there (seen in the corner of our synthetic-trained maps).
     """
 
     quality_sigma_px: float = 2.0
@@ -52,8 +54,11 @@ class PostprocessConfig:
     max_grasps: int = 5
     width_scale_px: float = WIDTH_SCALE_PX
     jaw_to_opening_ratio: float = 0.5
+    ignore_border_px: int = 0
 
     def __post_init__(self) -> None:
+        if self.ignore_border_px < 0:
+            raise InputError(f"ignore_border_px must be >= 0, got {self.ignore_border_px}")
         for name in ("quality_sigma_px", "angle_sigma_px", "width_sigma_px"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -117,6 +122,11 @@ def decode_maps(
     if len(set(shapes.values())) > 1:
         raise InputError(f"output maps differ in size: {shapes}")
     smoothed_quality = _smooth(maps["quality"], config.quality_sigma_px)
+    border = config.ignore_border_px
+    if border > 0:
+        inside = np.zeros(smoothed_quality.shape, dtype=bool)
+        inside[border:-border, border:-border] = True
+        smoothed_quality = np.where(inside, smoothed_quality, smoothed_quality.min())
     smoothed_cos = _smooth(maps["cos2"], config.angle_sigma_px)
     smoothed_sin = _smooth(maps["sin2"], config.angle_sigma_px)
     angle = np.arctan2(smoothed_sin, smoothed_cos) / 2.0

@@ -212,3 +212,22 @@ def test_decoding_rejects_non_finite_maps() -> None:
 def test_config_rejects_unusable_values(field: str, value: float, message: str) -> None:
     with pytest.raises(InputError, match=message):
         PostprocessConfig(**{field: value})
+
+
+def test_a_maximum_in_the_ignored_border_never_becomes_a_grasp() -> None:
+    size = 60
+    quality = np.zeros((size, size))
+    quality[30, 30] = 0.5
+    quality[1, 58] = 0.9  # a spurious corner maximum
+    cos2, sin2, width = np.ones_like(quality), np.zeros_like(quality), np.full_like(quality, 0.2)
+    sharp = {"quality_sigma_px": 0.0, "angle_sigma_px": 0.0, "width_sigma_px": 0.0, "min_peak_distance_px": 3}
+    plain = PostprocessConfig(**sharp, quality_threshold=0.1)
+    guarded = PostprocessConfig(**sharp, quality_threshold=0.1, ignore_border_px=3)
+    assert best_grasp(quality, cos2, sin2, width, plain).rectangle.center_x == 58
+    assert best_grasp(quality, cos2, sin2, width, guarded).rectangle.center_x == 30
+    assert [g.rectangle.center_x for g in detect_grasps(quality, cos2, sin2, width, guarded)] == [30]
+
+
+def test_a_negative_border_is_refused() -> None:
+    with pytest.raises(InputError, match="ignore_border_px"):
+        PostprocessConfig(ignore_border_px=-1)

@@ -141,6 +141,13 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
         integer_range=(1, _MAX_INPUT_SIZE_PX, 1),
     ),
     ParameterSpec(
+        "ignore_border",
+        PostprocessConfig().ignore_border_px,
+        "Network-input pixels along each edge of the quality map where no grasp is taken (edge outputs see "
+        "mostly padding).",
+        integer_range=(0, _MAX_INPUT_SIZE_PX // 2, 1),
+    ),
+    ParameterSpec(
         "sync_slop",
         0.03,
         "Colour and depth images pair up when their stamps differ by at most this many seconds.",
@@ -223,6 +230,7 @@ class DetectorNodeConfig:
     quality_threshold: float
     max_grasps: int
     min_peak_distance_px: int
+    ignore_border_px: int
     sync_slop_s: float
     qos_depth: int
     qos_reliability: str
@@ -261,6 +269,7 @@ class DetectorNodeConfig:
                 quality_threshold=self.quality_threshold,
                 max_grasps=self.max_grasps,
                 min_peak_distance_px=self.min_peak_distance_px,
+                ignore_border_px=self.ignore_border_px,
             ),
         )
 
@@ -405,6 +414,7 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         quality_threshold=_number(values, "quality_threshold"),
         max_grasps=_integer(values, "max_grasps"),
         min_peak_distance_px=_integer(values, "min_peak_distance"),
+        ignore_border_px=_integer(values, "ignore_border"),
         sync_slop_s=_number(values, "sync_slop"),
         qos_depth=_integer(values, "qos_depth"),
         qos_reliability=_choice(values, "qos_reliability", QOS_RELIABILITIES),

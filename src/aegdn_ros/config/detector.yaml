@@ -16,6 +16,7 @@
     quality_threshold: 0.2
     max_grasps: 5
     min_peak_distance: 20       # network px
+    ignore_border: 0            # network px along each edge of the quality map where no grasp is taken
     # Inputs
     sync_slop: 0.03             # s between paired colour and depth stamps
     qos_depth: 5                # read-only
