@@ -12,6 +12,9 @@ export FASTRTPS_DEFAULT_PROFILES_FILE="$_aegdn_root/config/fastdds_profile.xml"
 export ROS_LOG_DIR="${ROS_LOG_DIR:-${TMPDIR:-/tmp}/aegdn-ros-log}"
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-42}"
 export PYTHONUNBUFFERED=1
+# OpenMP threads sleep instead of spinning while they wait: on a shared 2-core machine spinning made
+# inference 10-20x slower whenever another process was busy (measured by `aegdn benchmark`).
+export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
 if [ -f "$_aegdn_root/install/setup.bash" ]; then
     # shellcheck disable=SC1091
     set +u; source "$_aegdn_root/install/setup.bash"; set -u 2>/dev/null || true

@@ -300,8 +300,9 @@ def make_backend(
     Falls back, logging a warning with the reason, where a feature is missing: bf16 -> fp32 (no
     hardware bf16), ``compiled`` -> ``fused`` (``torch.compile`` unavailable or failing). A
     ``compiled`` backend compiles at once on a zero input of ``example_shape`` ``(C, S, S)``
-    (default: from ``model.config``), so a failure shows here and not on the first frame;
-    that takes tens of seconds on a 2-core CPU. Raises ``ValueError`` for an unknown backend or
+    (default: from ``model.config``), so a failure shows here and not on the first frame; on a
+    2-core CPU that takes about 30 s the first time and a few seconds once Inductor's on-disk
+    cache holds the graph. Raises ``ValueError`` for an unknown backend or
     precision.
     """
     if backend not in BACKENDS:

@@ -41,7 +41,8 @@ class _PeakModel(nn.Module):
 
 
 def _detector(model: nn.Module, config: DetectorConfig | None = None) -> GraspDetector:
-    return GraspDetector(model, ModelConfig(modality="rgbd", input_size=INPUT_SIZE), config)  # type: ignore[arg-type]
+    # A stand-in network is no AE-GDN graph to fuse: run it as it is.
+    return GraspDetector(model, ModelConfig(modality="rgbd", input_size=INPUT_SIZE), config, backend="eager")  # type: ignore[arg-type]
 
 
 def _frame(depth_value_m: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
@@ -156,3 +157,16 @@ def test_weights_bring_the_crop_they_were_trained_on_unless_one_is_given(tmp_pat
     untagged = tmp_path / "untagged.safetensors"
     save_checkpoint(untagged, build_model(config), config)
     assert GraspDetector.from_checkpoint(untagged).config.crop_size_px == 0
+
+
+def test_the_fused_default_backend_finds_the_same_grasps_as_eager() -> None:
+    torch.manual_seed(1)
+    config = DetectorConfig(postprocess=PostprocessConfig(quality_threshold=-1e9, max_grasps=3))
+    model_config = ModelConfig(dense_layers=4, input_size=96)
+    model = build_model(model_config)
+    rgb, depth = _frame()
+    eager = GraspDetector(model, model_config, config, backend="eager").detect(rgb, depth, INTRINSICS)
+    fused = GraspDetector(model, model_config, config).detect(rgb, depth, INTRINSICS)
+    assert fused.candidates[0].image.rectangle.center_x == eager.candidates[0].image.rectangle.center_x
+    assert fused.candidates[0].image.rectangle.center_y == eager.candidates[0].image.rectangle.center_y
+    np.testing.assert_allclose(fused.quality_map, eager.quality_map, atol=1e-4)

@@ -173,7 +173,13 @@ def load_detector(config: DetectorNodeConfig) -> GraspDetector:
     """The pipeline for ``config``; a :class:`ParameterError` names the parameter at fault."""
     _check_device(config.device)
     try:
-        detector = GraspDetector.from_checkpoint(config.weights_path, config.detector_config(), config.device)
+        detector = GraspDetector.from_checkpoint(
+            config.weights_path,
+            config.detector_config(),
+            config.device,
+            backend=config.backend,  # type: ignore[arg-type]
+            precision=config.precision,  # type: ignore[arg-type]
+        )
     except CheckpointError as err:
         hint = "" if config.weights else " (weights is empty, meaning the shipped default; pass weights:=<checkpoint>)"
         raise ParameterError(f"parameter 'weights': {err}{hint}") from err

@@ -23,6 +23,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 
+from aegdn_core.backends import BACKENDS, PRECISIONS
 from aegdn_core.camera import matrix_from_xyz_quat
 from aegdn_core.errors import InputError
 from aegdn_core.model import INPUT_SIZE_MULTIPLE_PX, ModelConfig
@@ -94,6 +95,22 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
         constraints="one of '', depth, rgb, rgbd",
     ),
     ParameterSpec("device", "cpu", "Torch device for inference.", read_only=True, constraints="cpu, cuda or cuda:N"),
+    ParameterSpec(
+        "backend",
+        "fused",
+        "How the network runs: eager, folded (BatchNorm folded), fused (folded + merged heads + sub-pixel "
+        "transposed convolutions; exact, the default) or compiled (fused + torch.compile; falls back to fused "
+        "where no compiler works). See `aegdn benchmark`.",
+        read_only=True,
+        constraints="one of " + ", ".join(BACKENDS),
+    ),
+    ParameterSpec(
+        "precision",
+        "fp32",
+        "fp32, or bf16 on CPUs with AMX / AVX512-BF16 (falls back to fp32 elsewhere, with a warning).",
+        read_only=True,
+        constraints="fp32 or bf16",
+    ),
     ParameterSpec(
         "input_size",
         0,
@@ -222,6 +239,8 @@ class DetectorNodeConfig:
     weights: str
     modality: str
     device: str
+    backend: str
+    precision: str
     input_size: int
     crop_size_px: int
     crop_offset_xy: tuple[int, int]
@@ -398,6 +417,8 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
     device = _string(values, "device")
     if not _DEVICE_PATTERN.fullmatch(device):
         raise ParameterError(f"parameter 'device' must be cpu, cuda or cuda:N, got {device!r}")
+    backend = _choice(values, "backend", BACKENDS)
+    precision = _choice(values, "precision", PRECISIONS)
     base_frame = _string(values, "base_frame")
     if not base_frame:
         raise ParameterError("parameter 'base_frame' must not be empty")
@@ -406,6 +427,8 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         weights=_string(values, "weights"),
         modality=_choice(values, "modality", ("", *MODALITIES)),
         device=device,
+        backend=backend,
+        precision=precision,
         input_size=_integer(values, "input_size"),
         crop_size_px=_integer(values, "crop_size"),
         crop_offset_xy=(offset_x, offset_y),
