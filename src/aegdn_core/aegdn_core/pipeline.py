@@ -8,6 +8,7 @@ the camera frame, and express it in the base frame.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import math
@@ -158,6 +159,12 @@ class GraspDetector:
             config = dataclasses.replace(config, crop_size_px=trained_crop_px)
             _LOG.info("using the %d px centre crop the weights were trained with", trained_crop_px)
         return cls(loaded.model, loaded.config, config, device, backend, precision)
+
+    def with_config(self, config: DetectorConfig) -> GraspDetector:
+        """The same network, device and backend with other crop and post-processing settings (nothing rebuilt)."""
+        detector = copy.copy(self)
+        detector.config = config
+        return detector
 
     def predict_maps(self, network_input: NDArray[np.float32]) -> tuple[NDArray[np.float32], ...]:
         """The four raw output maps ``[S, S]`` (quality, cos 2θ, sin 2θ, width) of one ``[C, S, S]`` input."""

@@ -85,7 +85,8 @@ def _one_thread() -> Iterator[None]:
 
 def _detector(angle_rad: float) -> GraspDetector:
     model = _MapModel(angle_rad, TRUTH.opening_px / 2)
-    return GraspDetector(model, ModelConfig(dense_layers=2, input_size=NETWORK_PX))  # type: ignore[arg-type]
+    # A stand-in network is no AE-GDN graph to fuse: run it as it is.
+    return GraspDetector(model, ModelConfig(dense_layers=2, input_size=NETWORK_PX), backend="eager")  # type: ignore[arg-type]
 
 
 def test_a_prediction_equal_to_the_truth_scores_one_at_every_threshold() -> None:
@@ -258,6 +259,6 @@ class _Oracle(nn.Module):
 def test_training_targets_read_as_predictions_are_correct_on_real_samples(kind: str) -> None:
     dataset = open_dataset(kind, REAL_DATA / kind)  # type: ignore[arg-type]
     data = GraspTrainingData(dataset, list(range(len(dataset))), "rgbd", 300)
-    result = evaluate(GraspDetector(_Oracle(data), ModelConfig()), dataset, batch_size=2)
+    result = evaluate(GraspDetector(_Oracle(data), ModelConfig(), backend="eager"), dataset, batch_size=2)
     assert result.images == len(dataset)
     assert result.accuracy == (1.0, 1.0, 1.0)

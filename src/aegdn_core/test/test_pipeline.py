@@ -170,3 +170,12 @@ def test_the_fused_default_backend_finds_the_same_grasps_as_eager() -> None:
     assert fused.candidates[0].image.rectangle.center_x == eager.candidates[0].image.rectangle.center_x
     assert fused.candidates[0].image.rectangle.center_y == eager.candidates[0].image.rectangle.center_y
     np.testing.assert_allclose(fused.quality_map, eager.quality_map, atol=1e-4)
+
+
+def test_new_settings_keep_the_network_and_its_backend() -> None:
+    detector = _detector(_PeakModel((150, 150), 0.0, 40.0))
+    changed = detector.with_config(DetectorConfig(crop_size_px=200))
+    assert changed.config.crop_size_px == 200
+    assert detector.config.crop_size_px == 0
+    assert changed.backend is detector.backend
+    assert changed.model is detector.model

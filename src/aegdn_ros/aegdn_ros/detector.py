@@ -508,8 +508,7 @@ class DetectorNode(Node):
         if not names:
             return
         config = config_from_values(parameter_values(self))
-        old = self._settings.detector
-        detector = GraspDetector(old.model, old.model_config, config.detector_config(), config.device)
+        detector = self._settings.detector.with_config(config.detector_config())
         self._settings = _Settings(config, detector)
         self._pairer.slop_ns = round(config.sync_slop_s / _S_PER_NS)
         with self._hand_lock:
