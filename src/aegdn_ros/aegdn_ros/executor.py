@@ -98,6 +98,8 @@ EXECUTOR_PARAMETERS: tuple[ExecutorParameter, ...] = (
     ExecutorParameter("workspace_max", list(_DEFAULT_PICK.workspace_max_m), "[x, y, z] m: highest corner."),
     ExecutorParameter("max_opening_m", _DEFAULT_PICK.max_opening_m, "The gripper's maximum opening; wider grasps "
                       "are rejected."),
+    ExecutorParameter("opening_overshoot_m", _DEFAULT_PICK.opening_overshoot_m, "A grasp at most this much wider "
+                      "than max_opening_m is run fully open instead of rejected (0: reject every wider one)."),
     ExecutorParameter("opening_margin_m", _DEFAULT_PICK.opening_margin_m, "Opened this much wider than the grasp "
                       "before the descent (capped at max_opening_m)."),
     ExecutorParameter("max_approach_tilt_deg", math.degrees(_DEFAULT_PICK.max_approach_tilt_rad), "Largest angle "
@@ -219,6 +221,7 @@ def executor_config_from_values(values: Mapping[str, Any]) -> ExecutorConfig:
         workspace_max_m=(high[0], high[1], high[2]),
         max_opening_m=_number(values, "max_opening_m", 0.0),
         opening_margin_m=_number(values, "opening_margin_m", 0.0),
+        opening_overshoot_m=_number(values, "opening_overshoot_m", 0.0),
         min_quality=_number(values, "min_quality"),
         max_approach_tilt_rad=math.radians(_number(values, "max_approach_tilt_deg", 0.0, 90.0)),
         max_reach_m=_number(values, "max_reach_m", 0.0),

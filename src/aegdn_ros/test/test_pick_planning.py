@@ -248,3 +248,14 @@ def test_a_pick_config_with_an_infinite_quality_floor_is_refused() -> None:
 def test_a_grasp_target_of_the_wrong_shape_is_refused() -> None:
     with pytest.raises(InputError, match="T_base_grasp must be 4x4"):
         GraspTarget(np.eye(3), 0.05, 0.9)
+
+
+def test_a_grasp_a_little_wider_than_the_gripper_runs_fully_open_and_a_much_wider_one_is_refused() -> None:
+    config = PickConfig(opening_overshoot_m=0.03)
+    slightly = target(top_down(0.5, 0.0, 0.02), opening_m=0.10)
+    assert check_grasp(slightly, config).accepted
+    assert plan_pick(slightly, config).gripper_opening_m == pytest.approx(config.max_opening_m)
+    verdict = check_grasp(target(top_down(0.5, 0.0, 0.02), opening_m=0.12), config)
+    assert not verdict.accepted
+    assert "by more than 0.030 m" in verdict.reason
+    assert not check_grasp(slightly, PickConfig(opening_overshoot_m=0.0)).accepted
