@@ -16,6 +16,8 @@ plays standard rosbag2 bags through the `rosbags` library (rosbag2 itself is not
 
 from __future__ import annotations
 
+# AEGDN-ROS2-STAND-IN: scripts/setup.sh recognises this stand-in by this marker and never mistakes it for ROS.
+
 import argparse
 import os
 import shlex

@@ -34,6 +34,8 @@ fi
 
 # ros2 CLI stand-in: only where no real ros2 is on PATH (a real ROS install is left alone).
 real_ros2="$(PATH="$(echo "$PATH" | tr ':' '\n' | grep -v -x "$VENV/bin" | paste -sd:)" command -v ros2 || true)"
+# Another checkout's stand-in on PATH is not a real ros2.
+if [ -n "$real_ros2" ] && grep -q "AEGDN-ROS2-STAND-IN" "$real_ros2" 2>/dev/null; then real_ros2=""; fi
 if [ -z "$real_ros2" ]; then
     install -m 0755 /dev/null "$VENV/bin/ros2"
     printf '#!%s\n' "$VENV/bin/python" > "$VENV/bin/ros2"
