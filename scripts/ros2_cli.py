@@ -1,4 +1,6 @@
-"""A minimal `ros2` command for machines where ROS 2 comes from wheels and ros2cli is not available.
+"""AEGDN-ROS2-STAND-IN (scripts/setup.sh recognises the stand-in by this marker).
+
+A minimal `ros2` command for machines where ROS 2 comes from wheels and ros2cli is not available.
 
 Written here because the package registry has no ros2cli for Jazzy; where a real `ros2` exists the
 setup does not install this. It resolves executables exactly like `ros2 run`: the package's prefix from
@@ -15,8 +17,6 @@ plays standard rosbag2 bags through the `rosbags` library (rosbag2 itself is not
 """
 
 from __future__ import annotations
-
-# AEGDN-ROS2-STAND-IN: scripts/setup.sh recognises this stand-in by this marker and never mistakes it for ROS.
 
 import argparse
 import os
