@@ -5,6 +5,8 @@ from __future__ import annotations
 import functools
 import json
 import math
+from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -32,7 +34,9 @@ REQUIRED_KEYS = {"eager_fp32_ms", "best_ms", "best_backend", "ratio_to_eager_fp3
 
 @functools.cache
 def _tiny_result() -> BenchmarkResult:
-    return run_benchmark(BenchmarkConfig(backends=(("fused", "fp32"), ("folded", "bf16")), **TINY))
+    # Without the shipped weights, so the tiny network of TINY is what runs, with or without them on disk.
+    with mock.patch("aegdn_core.benchmark.default_weights_path", return_value=Path("/nonexistent.safetensors")):
+        return run_benchmark(BenchmarkConfig(backends=(("fused", "fp32"), ("folded", "bf16")), **TINY))
 
 
 def test_json_has_the_required_top_level_keys_and_a_consistent_ratio() -> None:
