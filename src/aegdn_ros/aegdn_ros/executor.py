@@ -45,6 +45,7 @@ from aegdn_interfaces.srv import ExecuteGrasp, GetGraspOutcome, MoveHand, PickOb
 from aegdn_ros.conversions import matrix_to_pose, pose_to_matrix, time_to_ns
 from aegdn_ros.errors import ConversionError
 from aegdn_ros.node_runner import run_node
+from aegdn_ros.param_values import read_flag, read_integer
 from aegdn_ros.pick_planning import GraspTarget, PickConfig, PickPlan, check_grasp, plan_pick, select_grasp
 
 __all__ = [
@@ -168,13 +169,6 @@ def _number(values: Mapping[str, Any], name: str, low: float = -math.inf, high: 
     return float(value)
 
 
-def _integer(values: Mapping[str, Any], name: str, low: int) -> int:
-    value = values[name]
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise InputError(f"parameter {name!r} must be an integer >= {low}, got {value!r}")
-    return value
-
-
 def _numbers(values: Mapping[str, Any], name: str, length: int) -> tuple[float, ...]:
     value = values[name]
     items = list(value) if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str) else None
@@ -191,13 +185,6 @@ def _string(values: Mapping[str, Any], name: str, allow_empty: bool = False) -> 
     value = values[name]
     if not isinstance(value, str) or not (value or allow_empty):
         raise InputError(f"parameter {name!r} must be a non-empty string, got {value!r}")
-    return value
-
-
-def _flag(values: Mapping[str, Any], name: str) -> bool:
-    value = values[name]
-    if not isinstance(value, bool):
-        raise InputError(f"parameter {name!r} must be true or false, got {value!r}")
     return value
 
 
@@ -234,8 +221,8 @@ def executor_config_from_values(values: Mapping[str, Any]) -> ExecutorConfig:
     return ExecutorConfig(
         pick=pick,
         mode=mode,
-        max_picks=_integer(values, "max_picks", 1),
-        max_consecutive_failures=_integer(values, "max_consecutive_failures", 1),
+        max_picks=read_integer(values, "max_picks", 1),
+        max_consecutive_failures=read_integer(values, "max_consecutive_failures", 1),
         observation_pose=observation_pose,
         settle_time_s=_number(values, "settle_time", 0.0),
         observation_timeout_s=_number(values, "observation_timeout", 0.0),
@@ -246,7 +233,7 @@ def executor_config_from_values(values: Mapping[str, Any]) -> ExecutorConfig:
         move_hand_service=_string(values, "move_hand_service"),
         gripper_service=_string(values, "gripper_service"),
         outcome_service=_string(values, "outcome_service", allow_empty=True),
-        autostart=_flag(values, "autostart"),
+        autostart=read_flag(values, "autostart"),
     )
 
 

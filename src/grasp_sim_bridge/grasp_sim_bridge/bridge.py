@@ -48,6 +48,7 @@ from aegdn_interfaces.srv import GetGraspOutcome, MoveHand, ResetScene, SetGripp
 from aegdn_ros.conversions import array_to_image, matrix_to_pose, ns_to_time, pose_to_matrix
 from aegdn_ros.errors import ConversionError
 from aegdn_ros.node_runner import run_node
+from aegdn_ros.param_values import read_flag, read_integer
 from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.frames import FINGERTIP_CENTRE_IN_HAND_M
 from grasp_sim_bridge.records import Frame
@@ -165,25 +166,11 @@ def _number(values: Mapping[str, Any], name: str, low: float, high: float) -> fl
     return float(value)
 
 
-def _integer(values: Mapping[str, Any], name: str, low: int) -> int:
-    value = values[name]
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise InputError(f"parameter {name!r} must be an integer >= {low}, got {value!r}")
-    return value
-
-
 def _choice(values: Mapping[str, Any], name: str, choices: tuple[str, ...]) -> str:
     value = values[name]
     if value not in choices:
         raise InputError(f"parameter {name!r} must be one of {', '.join(choices)}, got {value!r}")
     return str(value)
-
-
-def _flag(values: Mapping[str, Any], name: str) -> bool:
-    value = values[name]
-    if not isinstance(value, bool):
-        raise InputError(f"parameter {name!r} must be true or false, got {value!r}")
-    return value
 
 
 def _frame(values: Mapping[str, Any], name: str) -> str:
@@ -196,22 +183,22 @@ def _frame(values: Mapping[str, Any], name: str) -> str:
 def bridge_config_from_values(values: Mapping[str, Any]) -> BridgeConfig:
     """Check every parameter value and build the config; an :class:`InputError` names the parameter."""
     sim = SimConfig(
-        image_width_px=_integer(values, "image_width", 1),
-        image_height_px=_integer(values, "image_height", 1),
+        image_width_px=read_integer(values, "image_width", 1),
+        image_height_px=read_integer(values, "image_height", 1),
         vertical_fov_deg=_number(values, "vertical_fov_deg", 1.0, 170.0),
         renderer=_choice(values, "renderer", _RENDERERS),  # type: ignore[arg-type]
-        randomize_appearance=_flag(values, "randomize_appearance"),
+        randomize_appearance=read_flag(values, "randomize_appearance"),
         depth_noise_std_m=_number(values, "depth_noise_std", 0.0, 1.0),
         hold_time_s=_number(values, "hold_time", 0.0, 60.0),
     )
     return BridgeConfig(
         frame_rate_hz=_number(values, "frame_rate", 0.1, 60.0),
         clock_rate_hz=_number(values, "clock_rate", 1.0, 1000.0),
-        render_only_when_subscribed=_flag(values, "render_only_when_subscribed"),
-        seed=_integer(values, "seed", 0),
-        object_count=_integer(values, "object_count", 0),
+        render_only_when_subscribed=read_flag(values, "render_only_when_subscribed"),
+        seed=read_integer(values, "seed", 0),
+        object_count=read_integer(values, "object_count", 0),
         split=_choice(values, "split", _SPLITS),
-        remove_held_objects=_flag(values, "remove_held_objects"),
+        remove_held_objects=read_flag(values, "remove_held_objects"),
         base_frame=_frame(values, "base_frame"),
         camera_frame=_frame(values, "camera_frame"),
         image_reliability=_choice(values, "image_qos_reliability", _RELIABILITIES),
