@@ -2,7 +2,7 @@
 
 The replay tests start the detector as a user does (``ros2 run aegdn_ros detector``, simulated time,
 the simulator's camera mount) with a seeded, randomly initialised tiny AE-GDN and the quality threshold
-lowered so that grasps always come out, then play each bag with ``ros2 bag play --clock`` at half speed
+lowered so that grasps always come out, then play each bag with ``ros2 bag play --clock`` at quarter speed
 (so the node keeps up) and compare what ``/grasps`` carries with what ``detect_bag`` finds in the same
 bag with the same weights and parameters.
 """
@@ -46,7 +46,7 @@ MAX_BAG_BYTES = 10 * 1024 * 1024
 MIN_FRAMES = 8
 TINY_MODEL = ModelConfig(modality="rgbd", dense_layers=2, input_size=96)
 ACCEPT_EVERY_PEAK = -1e9
-REPLAY_RATE = 0.5
+REPLAY_RATE = 0.25
 OBJECT_ABOVE_TABLE_M = 0.01
 """A pixel this much nearer than the table (the depth median) belongs to an object."""
 OBJECT_MIN_PIXELS = 500

@@ -137,6 +137,9 @@ class GraspDetector:
         self.model = model.to(self.device).eval()
         example_shape = (model_config.in_channels, model_config.input_size, model_config.input_size)
         self.backend = make_backend(self.model, backend, precision, self.device, example_shape=example_shape)
+        # The first forward pass of a network is several times slower (kernel selection, allocations): pay it
+        # here, not on the first camera frame, where a live node would skip the frames behind it.
+        self.backend(torch.zeros((1, *example_shape), device=self.device))
 
     @classmethod
     def from_checkpoint(
