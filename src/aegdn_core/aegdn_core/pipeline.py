@@ -137,9 +137,6 @@ class GraspDetector:
         self.model = model.to(self.device).eval()
         example_shape = (model_config.in_channels, model_config.input_size, model_config.input_size)
         self.backend = make_backend(self.model, backend, precision, self.device, example_shape=example_shape)
-        # The first forward pass of a network is several times slower (kernel selection, allocations): pay it
-        # here, not on the first camera frame, where a live node would skip the frames behind it.
-        self.backend(torch.zeros((1, *example_shape), device=self.device))
 
     @classmethod
     def from_checkpoint(
@@ -162,6 +159,12 @@ class GraspDetector:
             config = dataclasses.replace(config, crop_size_px=trained_crop_px)
             _LOG.info("using the %d px centre crop the weights were trained with", trained_crop_px)
         return cls(loaded.model, loaded.config, config, device, backend, precision)
+
+    def warm_up(self) -> None:
+        """Run the network once on zeros: its first pass is several times slower (kernel selection,
+        allocations), and a live node would skip the camera frames queued behind it."""
+        shape = (1, self.model_config.in_channels, self.model_config.input_size, self.model_config.input_size)
+        self.backend(torch.zeros(shape, device=self.device))
 
     def with_config(self, config: DetectorConfig) -> GraspDetector:
         """The same network, device and backend with other crop and post-processing settings (nothing rebuilt)."""

@@ -179,3 +179,11 @@ def test_new_settings_keep_the_network_and_its_backend() -> None:
     assert detector.config.crop_size_px == 0
     assert changed.backend is detector.backend
     assert changed.model is detector.model
+
+
+def test_warming_up_runs_the_network_once_on_an_input_of_its_own_shape() -> None:
+    seen: list[tuple[int, ...]] = []
+    model = _PeakModel((150, 150), 0.0, 40.0)
+    model.register_forward_pre_hook(lambda _module, args: seen.append(tuple(args[0].shape)))
+    _detector(model).warm_up()
+    assert seen == [(1, 4, INPUT_SIZE, INPUT_SIZE)]

@@ -180,6 +180,7 @@ def load_detector(config: DetectorNodeConfig) -> GraspDetector:
             backend=config.backend,  # type: ignore[arg-type]
             precision=config.precision,  # type: ignore[arg-type]
         )
+        detector.warm_up()
     except CheckpointError as err:
         hint = "" if config.weights else " (weights is empty, meaning the shipped default; pass weights:=<checkpoint>)"
         raise ParameterError(f"parameter 'weights': {err}{hint}") from err
