@@ -2,12 +2,15 @@
 
 An eye-in-hand camera moves with the arm, so the hand pose that belongs to a frame is the one at the
 image's stamp, not the latest one (SPEC §7). This plays the part tf2's buffer plays in a full ROS
-install (tf2 is not available from the package registry).
+install (tf2 is not available from the package registry), including tf2's wait for a transform that
+has not arrived yet: a frame's image may be delivered a moment before the pose that carries its stamp.
 """
 
 from __future__ import annotations
 
 import bisect
+import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -34,7 +37,8 @@ class PoseHistory:
 
     ``lookup(t)`` interpolates between the two samples around ``t`` when both lie within
     ``tolerance_s`` of it, else returns the nearest sample within ``tolerance_s``, else raises
-    :class:`InputError` saying how far the nearest sample was.
+    :class:`InputError` saying how far the nearest sample was. With ``wait_s`` it first waits, up to that
+    long, for a sample at or after ``t`` when none has arrived yet. Safe to use from several threads.
     """
 
     def __init__(self, tolerance_s: float = 0.05, max_samples: int = 200) -> None:
@@ -43,20 +47,34 @@ class PoseHistory:
         self.tolerance_s = tolerance_s
         self._times: deque[float] = deque(maxlen=max_samples)
         self._poses: deque[NDArray[np.float64]] = deque(maxlen=max_samples)
+        self._changed = threading.Condition()
 
     def __len__(self) -> int:
-        return len(self._times)
+        with self._changed:
+            return len(self._times)
 
     def add(self, t_s: float, T: NDArray[np.floating]) -> None:
         """Record a pose; a sample older than the newest one resets the history (time jumped back)."""
-        if self._times and t_s < self._times[-1]:
-            self._times.clear()
-            self._poses.clear()
-        self._times.append(float(t_s))
-        self._poses.append(np.array(T, dtype=np.float64))
+        pose = np.array(T, dtype=np.float64)
+        with self._changed:
+            if self._times and t_s < self._times[-1]:
+                self._times.clear()
+                self._poses.clear()
+            self._times.append(float(t_s))
+            self._poses.append(pose)
+            self._changed.notify_all()
 
-    def lookup(self, t_s: float) -> PoseLookup:
+    def lookup(self, t_s: float, wait_s: float = 0.0) -> PoseLookup:
         """The pose at ``t_s``; see the class docstring."""
+        deadline = time.monotonic() + wait_s
+        with self._changed:
+            while not self._times or self._times[-1] < t_s:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not self._changed.wait(remaining):
+                    break
+            return self._lookup_now(t_s)
+
+    def _lookup_now(self, t_s: float) -> PoseLookup:
         if not self._times:
             raise InputError("no pose received yet")
         times = list(self._times)

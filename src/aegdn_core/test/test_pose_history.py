@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -52,6 +55,51 @@ def test_a_time_far_from_every_sample_is_refused_with_the_gap() -> None:
     history.add(1.0, _pose(1.0))
     with pytest.raises(InputError, match=r"no pose within 50 ms .*nearest 500 ms away"):
         history.lookup(1.5)
+
+
+def _add_later(history: PoseHistory, delay_s: float, t_s: float, T: np.ndarray) -> threading.Timer:
+    timer = threading.Timer(delay_s, history.add, args=(t_s, T))
+    timer.start()
+    return timer
+
+
+def test_a_lookup_waits_for_the_pose_that_arrives_after_the_image() -> None:
+    history = PoseHistory(tolerance_s=0.05)
+    history.add(1.0, _pose(1.0))
+    timer = _add_later(history, 0.05, 1.1, _pose(1.1))
+    found = history.lookup(1.1, wait_s=30.0)
+    timer.join()
+    assert not found.interpolated
+    assert found.T[0, 3] == pytest.approx(1.1)
+
+
+def test_without_a_wait_the_same_lookup_is_refused_at_once() -> None:
+    history = PoseHistory(tolerance_s=0.05)
+    history.add(1.0, _pose(1.0))
+    timer = _add_later(history, 0.2, 1.1, _pose(1.1))
+    with pytest.raises(InputError, match="nearest 100 ms away"):
+        history.lookup(1.1)
+    timer.join()
+
+
+def test_a_wait_that_no_pose_ends_refuses_after_its_timeout() -> None:
+    history = PoseHistory(tolerance_s=0.05)
+    history.add(1.0, _pose(1.0))
+    started = time.monotonic()
+    with pytest.raises(InputError, match="nearest 500 ms away"):
+        history.lookup(1.5, wait_s=0.05)
+    assert time.monotonic() - started >= 0.05
+
+
+def test_an_older_pose_arriving_during_the_wait_does_not_end_it() -> None:
+    history = PoseHistory(tolerance_s=0.05)
+    history.add(1.0, _pose(1.0))
+    early = _add_later(history, 0.02, 1.05, _pose(1.05))
+    late = _add_later(history, 0.1, 1.2, _pose(1.2))
+    found = history.lookup(1.2, wait_s=30.0)
+    early.join()
+    late.join()
+    assert found.T[0, 3] == pytest.approx(1.2)
 
 
 def test_an_empty_history_is_refused() -> None:

@@ -231,7 +231,6 @@ class DetectorNode(Node):
         self._slot: LatestSlot[_FrameSet] = LatestSlot()
         self._last_seq = 0  # written by the sensor callbacks only (one mutually exclusive group)
         self._hand_poses = PoseHistory(config.hand_pose_tolerance_s)
-        self._hand_lock = threading.Lock()
         self._camera_info: CameraInfo | None = None
         self._waiters: list[_Waiter] = []
         self._waiters_lock = threading.Lock()
@@ -323,8 +322,7 @@ class DetectorNode(Node):
         except ConversionError as err:
             self._report(ProblemKind.HAND_POSE, f"hand pose ignored: {err}", rejected_frame=False)
             return
-        with self._hand_lock:
-            self._hand_poses.add(time_to_ns(msg.header.stamp) * _S_PER_NS, T_base_hand)
+        self._hand_poses.add(time_to_ns(msg.header.stamp) * _S_PER_NS, T_base_hand)
 
     # --- inference (own mutually exclusive group) -------------------------------------------------
 
@@ -384,12 +382,11 @@ class DetectorNode(Node):
     def _camera_pose(self, stamp_s: float, config: DetectorNodeConfig) -> NDArray[np.float64]:
         if not config.eye_in_hand:
             return config.T_base_camera_fixed
-        with self._hand_lock:
-            try:
-                lookup = self._hand_poses.lookup(stamp_s)
-            except InputError as err:
-                message = f"no hand pose for the image at {stamp_s:.3f} s: {err}"
-                raise _FrameError(ProblemKind.HAND_POSE, message) from err
+        try:
+            lookup = self._hand_poses.lookup(stamp_s, wait_s=config.hand_pose_wait_s)
+        except InputError as err:
+            message = f"no hand pose for the image at {stamp_s:.3f} s: {err}"
+            raise _FrameError(ProblemKind.HAND_POSE, message) from err
         return lookup.T @ config.T_hand_camera
 
     def _report_skipped_grasps(self, detection: Detection) -> None:
@@ -512,8 +509,7 @@ class DetectorNode(Node):
         detector = self._settings.detector.with_config(config.detector_config())
         self._settings = _Settings(config, detector)
         self._pairer.slop_ns = round(config.sync_slop_s / _S_PER_NS)
-        with self._hand_lock:
-            self._hand_poses.tolerance_s = config.hand_pose_tolerance_s
+        self._hand_poses.tolerance_s = config.hand_pose_tolerance_s
         self._error_log.period_s = config.error_log_period_s
         self.get_logger().info(f"parameters changed: {', '.join(names)}")
 

@@ -214,6 +214,13 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
         float_range=(0.0, 1.0),
     ),
     ParameterSpec(
+        "hand_pose_wait",
+        0.1,
+        "A frame whose stamp is newer than every hand pose received waits up to this many seconds for one "
+        "(the image may arrive before the pose that goes with it).",
+        float_range=(0.0, 1.0),
+    ),
+    ParameterSpec(
         "diagnostic_period",
         1.0,
         "Seconds between two DiagnosticArray messages on /diagnostics.",
@@ -259,6 +266,7 @@ class DetectorNodeConfig:
     base_camera_transform: tuple[float, ...]
     base_frame: str
     hand_pose_tolerance_s: float
+    hand_pose_wait_s: float
     diagnostic_period_s: float
     error_log_period_s: float
 
@@ -447,6 +455,7 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         base_camera_transform=_pose(values, "base_camera_transform"),
         base_frame=base_frame,
         hand_pose_tolerance_s=_number(values, "hand_pose_tolerance"),
+        hand_pose_wait_s=_number(values, "hand_pose_wait"),
         diagnostic_period_s=_number(values, "diagnostic_period"),
         error_log_period_s=_number(values, "error_log_period"),
     )

@@ -30,6 +30,7 @@
     base_camera_transform: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]   # fixed camera: optical frame in base_frame
     base_frame: "base_link"
     hand_pose_tolerance: 0.05   # s
+    hand_pose_wait: 0.1         # s a frame waits for a hand pose at or after its stamp
     # Reporting
     diagnostic_period: 1.0      # s (read-only)
     error_log_period: 5.0       # s per kind of problem

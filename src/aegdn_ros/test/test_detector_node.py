@@ -18,7 +18,7 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -142,6 +142,8 @@ class FrameSet:
     """Stamp of the hand pose relative to the images (None: no hand pose)."""
     hand_pose: tuple[float, ...] = HAND_POSE
     hand_frame: str = BASE_FRAME
+    hand_after_images_s: float | None = None
+    """Publish the hand pose this long after the images instead of before them."""
 
 
 def good_frames(depth_encoding: str = "32FC1") -> FrameSet:
@@ -275,15 +277,28 @@ class Harness:
         return False
 
     def publish(self, frames: FrameSet) -> Time:
-        """Publish one frame set stamped now (hand pose first, so it is there when the images are)."""
+        """Publish one frame set stamped now (hand pose first, so it is there when the images are, unless
+        ``hand_after_images_s`` says otherwise)."""
         now_ns = self.node.get_clock().now().nanoseconds
         stamp = Time(sec=now_ns // 1_000_000_000, nanosec=now_ns % 1_000_000_000)
-        if frames.hand_offset_s is not None:
-            hand_ns = now_ns + round(frames.hand_offset_s * 1e9)
-            hand_stamp = Time(sec=hand_ns // 1_000_000_000, nanosec=hand_ns % 1_000_000_000)
-            hand = PoseStamped(pose=_pose_msg(frames.hand_pose))
-            hand.header.stamp, hand.header.frame_id = hand_stamp, frames.hand_frame
-            self.hand_pub.publish(hand)
+        if frames.hand_after_images_s is None:
+            self._publish_hand_pose(frames, now_ns)
+        self._publish_camera(frames, stamp)
+        if frames.hand_after_images_s is not None:
+            time.sleep(frames.hand_after_images_s)
+            self._publish_hand_pose(frames, now_ns)
+        return stamp
+
+    def _publish_hand_pose(self, frames: FrameSet, image_ns: int) -> None:
+        if frames.hand_offset_s is None:
+            return
+        hand_ns = image_ns + round(frames.hand_offset_s * 1e9)
+        hand = PoseStamped(pose=_pose_msg(frames.hand_pose))
+        hand.header.stamp = Time(sec=hand_ns // 1_000_000_000, nanosec=hand_ns % 1_000_000_000)
+        hand.header.frame_id = frames.hand_frame
+        self.hand_pub.publish(hand)
+
+    def _publish_camera(self, frames: FrameSet, stamp: Time) -> None:
         if frames.info is not None:
             frames.info.header.stamp, frames.info.header.frame_id = stamp, CAMERA_FRAME
             self.info_pub.publish(frames.info)
@@ -292,7 +307,6 @@ class Harness:
             if image is not None:
                 image.header.stamp, image.header.frame_id = stamp, CAMERA_FRAME
                 publisher.publish(image)
-        return stamp
 
     def serve(self, frames: FrameSet, timeout_s: float = WAIT_S) -> tuple[PoseStamped, GraspArray]:
         """Publish until a grasp pose with the frame's stamp arrives; that pose and its grasp array."""
@@ -592,6 +606,29 @@ def test_bad_input_is_logged_and_diagnosed_and_the_next_good_frame_is_served(det
     assert status.name == "/detector: detection"
     detector.harness.serve(good_frames())
     assert detector.process.poll() is None
+
+
+HAND_POSE_LATE_S = 0.03
+"""The hand pose follows its images by this much: within the default hand_pose_wait, beyond nothing else."""
+
+
+def test_a_frame_whose_hand_pose_arrives_after_its_images_waits_for_it_and_is_served(detector: Detector) -> None:
+    # serve() retries every RETRY_PERIOD_S, far beyond hand_pose_tolerance, so an older pose never answers.
+    pose, grasps = detector.harness.serve(replace(good_frames(), hand_after_images_s=HAND_POSE_LATE_S))
+    assert pose.header.frame_id == BASE_FRAME
+    assert grasps.grasps
+
+
+def test_without_the_wait_the_same_late_hand_pose_leaves_the_frame_refused(detector: Detector) -> None:
+    harness = detector.harness
+    assert harness.set_parameter("hand_pose_wait", 0.0) == (True, "")
+    try:
+        late = replace(good_frames(), hand_after_images_s=HAND_POSE_LATE_S)
+        line = _feed_until_logged(detector, late, r"\[hand pose\] no hand pose for the image at .* no pose within 50 ms")
+        assert "[ERROR]" in line
+    finally:
+        assert harness.set_parameter("hand_pose_wait", 0.1) == (True, "")
+    harness.serve(good_frames())
 
 
 def test_a_repeated_problem_is_logged_once_per_period_while_every_occurrence_is_counted(detector: Detector) -> None:
