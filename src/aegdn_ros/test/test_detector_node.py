@@ -624,7 +624,8 @@ def test_without_the_wait_the_same_late_hand_pose_leaves_the_frame_refused(detec
     assert harness.set_parameter("hand_pose_wait", 0.0) == (True, "")
     try:
         late = replace(good_frames(), hand_after_images_s=HAND_POSE_LATE_S)
-        line = _feed_until_logged(detector, late, r"\[hand pose\] no hand pose for the image at .* no pose within 50 ms")
+        refusal = r"\[hand pose\] no hand pose for the image at .* no pose within 50 ms"
+        line = _feed_until_logged(detector, late, refusal)
         assert "[ERROR]" in line
     finally:
         assert harness.set_parameter("hand_pose_wait", 0.1) == (True, "")
