@@ -26,6 +26,7 @@ setup(
             f"record = {PACKAGE}.record:main",
             f"replay = {PACKAGE}.replay:main",
             f"detect_bag = {PACKAGE}.offline_detect:main",
+            f"latency_benchmark = {PACKAGE}.latency_benchmark:main",
         ]
     },
 )

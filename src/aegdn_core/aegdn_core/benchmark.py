@@ -84,6 +84,7 @@ __all__ = [
     "StageTimings",
     "format_table",
     "parse_backend_list",
+    "process_memory_mib",
     "run_benchmark",
     "synthetic_scene",
 ]
@@ -339,9 +340,9 @@ def _reset_peak_memory(device: torch.device) -> bool:
     return True
 
 
-def _status_mib(field_name: str) -> float | None:
+def _status_mib(field_name: str, pid: int | str = "self") -> float | None:
     try:
-        for line in Path("/proc/self/status").read_text().splitlines():
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith(f"{field_name}:"):
                 return float(line.split()[1]) / _KIB_PER_MIB
     except OSError:
@@ -363,6 +364,12 @@ def _current_memory_mib(device: torch.device) -> float:
         return torch.cuda.memory_allocated(device) / _MIB
     current = _status_mib("VmRSS")
     return current if current is not None else _process_peak_rss_mib()
+
+
+def process_memory_mib(pid: int) -> float:
+    """Resident memory of process ``pid`` now (MiB; NaN where /proc cannot tell)."""
+    current = _status_mib("VmRSS", pid)
+    return current if current is not None else float("nan")
 
 
 def _process_peak_rss_mib() -> float:

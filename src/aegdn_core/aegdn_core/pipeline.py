@@ -34,7 +34,7 @@ from aegdn_core.checkpoint import load_checkpoint
 from aegdn_core.errors import InputError
 from aegdn_core.grasp import DetectedGrasp
 from aegdn_core.model import AEGDN, ModelConfig
-from aegdn_core.postprocess import PostprocessConfig, decode_maps, detect_grasps
+from aegdn_core.postprocess import PostprocessConfig, decode_maps, grasps_from_decoded
 from aegdn_core.preprocess import CropResize, center_crop, crop_from_roi, prepare_input
 
 __all__ = [
@@ -209,13 +209,13 @@ class GraspDetector:
         prepared = time.perf_counter()
         maps = self.predict_maps(network_input)
         inferred = time.perf_counter()
-        grasps = detect_grasps(*maps, config=self.config.postprocess, crop=crop)
+        decoded = decode_maps(*maps, config=self.config.postprocess)
+        grasps = grasps_from_decoded(decoded, self.config.postprocess, crop)
         candidates = tuple(self._locate(g, depth, intrinsics, T_base_camera, base_frame, camera_frame) for g in grasps)
-        quality_map = decode_maps(*maps, config=self.config.postprocess).quality
         finished = time.perf_counter()
         return Detection(
             candidates=candidates,
-            quality_map=quality_map,
+            quality_map=decoded.quality,
             crop=crop,
             preprocess_s=prepared - started,
             inference_s=inferred - prepared,

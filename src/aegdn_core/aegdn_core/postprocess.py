@@ -28,6 +28,7 @@ __all__ = [
     "best_grasp",
     "decode_maps",
     "detect_grasps",
+    "grasps_from_decoded",
 ]
 
 WIDTH_SCALE_PX = 150.0
@@ -202,7 +203,13 @@ def detect_grasps(
     With ``crop``, centres and lengths are in original-image pixels; the angle is unchanged
     because the crop and resize scale both axes alike. Without it, network-input pixels.
     """
-    decoded = decode_maps(quality, cos2, sin2, width, config)
+    return grasps_from_decoded(decode_maps(quality, cos2, sin2, width, config), config, crop)
+
+
+def grasps_from_decoded(
+    decoded: DecodedMaps, config: PostprocessConfig, crop: CropResize | None = None
+) -> list[DetectedGrasp]:
+    """:func:`detect_grasps` on maps already decoded (for a caller that also needs the decoded maps)."""
     return [_grasp_at(decoded, row, column, config, crop) for row, column in _peak_pixels(decoded.quality, config)]
 
 

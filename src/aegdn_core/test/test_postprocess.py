@@ -17,6 +17,7 @@ from aegdn_core.postprocess import (
     best_grasp,
     decode_maps,
     detect_grasps,
+    grasps_from_decoded,
 )
 from aegdn_core.preprocess import CropResize
 
@@ -70,6 +71,14 @@ def test_two_blobs_give_two_grasps_best_first_with_their_angle_and_width() -> No
     assert first.rectangle.opening_px == pytest.approx(60.0, abs=1e-3)
     assert second.rectangle.opening_px == pytest.approx(30.0, abs=1e-3)
     assert first.rectangle.jaw_px == pytest.approx(30.0, abs=1e-3)
+
+
+def test_grasps_from_maps_decoded_once_are_the_grasps_detect_grasps_finds() -> None:
+    maps = two_blob_maps()
+    crop = CropResize(x0=40, y0=10, size_px=200, output_size=SIZE_PX)
+    decoded = decode_maps(*maps, CONFIG)
+    assert grasps_from_decoded(decoded, CONFIG, crop) == detect_grasps(*maps, CONFIG, crop=crop)
+    assert len(grasps_from_decoded(decoded, CONFIG)) == 2
 
 
 def test_smoothing_the_raw_angle_would_have_lost_the_near_vertical_grasp() -> None:

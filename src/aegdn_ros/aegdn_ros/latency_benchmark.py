@@ -1,0 +1,421 @@
+"""``ros2 run aegdn_ros latency_benchmark``: the detector node end to end, as another process sees it.
+
+It starts the detector as users do (a child ``ros2 run aegdn_ros detector``, fixed camera, every peak
+accepted so that each frame set yields a ``/grasp_pose``), publishes 640x480 ``rgb8`` colour, ``32FC1``
+depth and camera info from this process (the core benchmark's synthetic tabletop scenes) and receives
+``/grasp_pose`` here. Latency is receive time minus publish time, both read in this process.
+
+1. **Forward**: the model forward of the same weights, backend and precision, timed in this process
+   before the detector starts (median of ``--forward-repeats``, the threads the detector uses).
+2. **Paced**: after a few warm-up frame sets, one every ``--paced-period`` seconds, so the detector is
+   idle when each arrives: median and 95th percentile latency, and the median's ratio to the forward
+   time; the detector's own timings (its ``/diagnostics``) split the figure into its parts.
+3. **Soak**: ``--soak-rate`` Hz for ``--soak-seconds``: the share of frame sets answered, those the node
+   skipped (newest wins, from its ``/diagnostics``), latency in the first and the second half, and the
+   detector's resident memory sampled every second, its growth measured after the first quarter.
+
+No figure here is a pass/fail test: machines are shared and noisy. The tests check that the figures exist
+and add up; this command prints them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import Header
+
+from aegdn_core.backends import BACKENDS, PRECISIONS
+from aegdn_core.benchmark import process_memory_mib, synthetic_scene
+from aegdn_core.errors import AegdnError
+from aegdn_core.pipeline import GraspDetector, default_weights_path
+from aegdn_core.preprocess import prepare_input
+from aegdn_ros.bag_io import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GRASP_POSE_TOPIC
+from aegdn_ros.conversions import array_to_image, ns_to_time, time_to_ns
+from aegdn_ros.detector_params import default_values
+
+__all__ = ["LatencyConfig", "LatencyResult", "format_report", "main", "run_latency_benchmark"]
+
+DIAGNOSTICS_TOPIC = "/diagnostics"
+SKIPPED_KEY = "frame sets skipped (newest wins)"
+NODE_TIMING_KEYS = ("inference latency", "processing latency", "end-to-end latency (stamp to publish)")
+"""The detector's own timings, from its /diagnostics: they split the end-to-end figure into its parts."""
+ACCEPT_EVERY_PEAK = -1.0
+"""The detector's quality threshold here: every frame set must produce a pose, whatever the weights say."""
+FOCAL_PX = 615.0
+"""A RealSense D435's colour focal length at 640x480."""
+CAMERA_FRAME = "camera_color_optical_frame"
+OUTPUT_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+SENSOR_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+WARM_UP_FRAME_SETS = 3
+"""Sent and not counted before the paced phase: the node's first frames wait for its CameraInfo and first pass."""
+MEMORY_SAMPLE_PERIOD_S = 1.0
+SCENE_COUNT = 8
+DRAIN_S = 2.0
+STOP_TIMEOUT_S = 15.0
+
+
+@dataclass(frozen=True)
+class LatencyConfig:
+    """What to run; ``weights`` None means the shipped weights, ``backend``/``precision`` the detector's defaults."""
+
+    weights: str | None = None
+    backend: str = str(default_values()["backend"])
+    precision: str = str(default_values()["precision"])
+    threads: int = 2
+    forward_repeats: int = 30
+    paced_frames: int = 40
+    paced_period_s: float = 0.25
+    soak_rate_hz: float = 30.0
+    soak_seconds: float = 20.0
+    startup_timeout_s: float = 120.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS or self.precision not in PRECISIONS:
+            raise ValueError(f"unknown backend {self.backend}-{self.precision}: {BACKENDS} x {PRECISIONS}")
+        for name in ("threads", "forward_repeats", "paced_frames"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("paced_period_s", "soak_rate_hz", "soak_seconds", "startup_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class LatencyStats:
+    """Latencies of the frame sets that came back (ms)."""
+
+    answered: int
+    median_ms: float
+    p95_ms: float
+    max_ms: float
+
+
+@dataclass(frozen=True)
+class LatencyResult:
+    """Everything one run measured; ``asdict`` of it is the ``--json`` output."""
+
+    weights: str
+    backend: str
+    precision: str
+    input_size: int
+    image_size: tuple[int, int]
+    threads: int
+    forward_ms: float
+    paced: LatencyStats
+    paced_sent: int
+    paced_ratio_to_forward: float
+    soak_rate_hz: float
+    soak_sent: int
+    soak: LatencyStats
+    soak_first_half: LatencyStats
+    soak_second_half: LatencyStats
+    soak_skipped_by_node: int
+    node_timings: dict[str, str]
+    """The detector's own view at the end of the paced phase (its /diagnostics)."""
+    memory_mib: tuple[float, ...]
+    memory_growth_mib: float
+    """Last sample minus the sample at the end of the soak's first quarter (warm-up excluded)."""
+
+
+def _stats(latencies_s: Sequence[float]) -> LatencyStats:
+    if not latencies_s:
+        return LatencyStats(0, float("nan"), float("nan"), float("nan"))
+    ms = np.asarray(latencies_s) * 1e3
+    return LatencyStats(len(ms), float(np.median(ms)), float(np.percentile(ms, 95)), float(ms.max()))
+
+
+def _forward_ms(config: LatencyConfig, rgb: np.ndarray, depth_m: np.ndarray) -> tuple[float, int]:
+    """Median forward time (ms) of the detector's network at batch 1, and its input side."""
+    torch.set_num_threads(config.threads)
+    detector = GraspDetector.from_checkpoint(
+        config.weights, backend=config.backend, precision=config.precision  # type: ignore[arg-type]
+    )
+    detector.warm_up()
+    height, width = depth_m.shape
+    crop = detector.config.crop_for(height, width, detector.model_config.input_size)
+    network_input = prepare_input(rgb, depth_m, crop, detector.model_config.modality)
+    times = []
+    for _ in range(config.forward_repeats):
+        started = time.perf_counter()
+        detector.predict_maps(network_input)
+        times.append(time.perf_counter() - started)
+    return statistics.median(times) * 1e3, detector.model_config.input_size
+
+
+class _Client:
+    """This process's node: publishes frame sets, times the ``/grasp_pose`` that answers each."""
+
+    def __init__(self, context: Context, scenes: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+        self.node = Node("latency_benchmark", context=context)
+        self._color_pub = self.node.create_publisher(Image, COLOR_TOPIC, SENSOR_QOS)
+        self._depth_pub = self.node.create_publisher(Image, DEPTH_TOPIC, SENSOR_QOS)
+        self._info_pub = self.node.create_publisher(CameraInfo, CAMERA_INFO_TOPIC, SENSOR_QOS)
+        self.node.create_subscription(PoseStamped, GRASP_POSE_TOPIC, self._on_pose, OUTPUT_QOS)
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, OUTPUT_QOS)
+        height, width = scenes[0][1].shape
+        self._messages = [
+            (array_to_image(rgb, "rgb8"), array_to_image(depth, "32FC1")) for rgb, depth in scenes
+        ]  # fmt: skip
+        self._info = CameraInfo(width=width, height=height)
+        self._info.k = [FOCAL_PX, 0.0, (width - 1) / 2, 0.0, FOCAL_PX, (height - 1) / 2, 0.0, 0.0, 1.0]
+        self._lock = threading.Lock()
+        self._sent_at: dict[int, float] = {}
+        self._latencies: dict[int, float] = {}
+        self.skipped_by_node = 0
+        self.node_timings: dict[str, str] = {}
+        self._count = 0
+        self._executor = SingleThreadedExecutor(context=context)
+        self._executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._executor.spin, daemon=True)
+        self._thread.start()
+
+    def wait_for_detector(self, timeout_s: float, process: subprocess.Popen) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if process.poll() is not None:
+                raise RuntimeError(f"the detector exited with status {process.returncode} while starting")
+            if self.node.count_publishers(GRASP_POSE_TOPIC) > 0 and self.node.count_subscribers(DEPTH_TOPIC) > 0:
+                return
+            time.sleep(0.1)
+        raise RuntimeError(f"the detector did not come up within {timeout_s:.0f} s")
+
+    def publish(self) -> int:
+        """Publish the next frame set stamped now; its stamp (ns)."""
+        color, depth = self._messages[self._count % len(self._messages)]
+        self._count += 1
+        stamp_ns = self.node.get_clock().now().nanoseconds
+        header = Header(stamp=ns_to_time(stamp_ns), frame_id=CAMERA_FRAME)
+        color.header = depth.header = self._info.header = header
+        with self._lock:
+            self._sent_at[stamp_ns] = time.perf_counter()
+        self._info_pub.publish(self._info)
+        self._depth_pub.publish(depth)
+        self._color_pub.publish(color)
+        return stamp_ns
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        received = time.perf_counter()
+        stamp_ns = time_to_ns(msg.header.stamp)
+        with self._lock:
+            sent = self._sent_at.get(stamp_ns)
+            if sent is not None:
+                self._latencies[stamp_ns] = received - sent
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            for value in status.values:
+                if value.key == SKIPPED_KEY:
+                    self.skipped_by_node = int(value.value)
+                elif value.key in NODE_TIMING_KEYS:
+                    self.node_timings[value.key] = value.value
+
+    def latencies(self, stamps: Sequence[int]) -> list[float]:
+        with self._lock:
+            return [self._latencies[s] for s in stamps if s in self._latencies]
+
+    def close(self) -> None:
+        self._executor.shutdown()
+        self.node.destroy_node()
+        self._thread.join(timeout=5.0)
+
+
+def _detector_command(config: LatencyConfig) -> list[str]:
+    weights = config.weights or str(default_weights_path())
+    params = {
+        "weights": weights,
+        "backend": config.backend,
+        "precision": config.precision,
+        "eye_in_hand": "false",
+        "quality_threshold": repr(ACCEPT_EVERY_PEAK),
+    }
+    command = ["ros2", "run", "aegdn_ros", "detector", "--ros-args"]
+    for name, value in params.items():
+        command += ["-p", f"{name}:={value}"]
+    return command
+
+
+def _stop(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def _paced(client: _Client, config: LatencyConfig) -> list[int]:
+    for _ in range(WARM_UP_FRAME_SETS):
+        client.publish()
+        time.sleep(config.paced_period_s)
+    stamps = []
+    for _ in range(config.paced_frames):
+        stamps.append(client.publish())
+        time.sleep(config.paced_period_s)
+    return stamps
+
+
+def _soak(client: _Client, config: LatencyConfig, pid: int) -> tuple[list[int], list[float]]:
+    period_s = 1.0 / config.soak_rate_hz
+    stamps: list[int] = []
+    memory: list[float] = []
+    started = time.monotonic()
+    next_sample = started
+    while (now := time.monotonic()) - started < config.soak_seconds:
+        if now >= next_sample:
+            memory.append(process_memory_mib(pid))
+            next_sample += MEMORY_SAMPLE_PERIOD_S
+        stamps.append(client.publish())
+        # Absolute schedule: a slow publish shortens the next sleep instead of lowering the rate.
+        time.sleep(max(0.0, started + len(stamps) * period_s - time.monotonic()))
+    time.sleep(DRAIN_S)
+    memory.append(process_memory_mib(pid))
+    return stamps, memory
+
+
+def run_latency_benchmark(config: LatencyConfig, log_path: Path | None = None) -> LatencyResult:
+    """Run the three phases of the module docstring; the detector's output goes to ``log_path``."""
+    rng = np.random.default_rng(config.seed)
+    scenes = [synthetic_scene(rng) for _ in range(SCENE_COUNT)]
+    forward_ms, input_size = _forward_ms(config, *scenes[0])
+    log = log_path.open("w") if log_path is not None else subprocess.DEVNULL
+    process = subprocess.Popen(
+        _detector_command(config), stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ)
+    )  # fmt: skip
+    context = Context()
+    rclpy.init(context=context)
+    client = _Client(context, scenes)
+    try:
+        client.wait_for_detector(config.startup_timeout_s, process)
+        paced_stamps = _paced(client, config)
+        time.sleep(DRAIN_S)
+        skipped_before = client.skipped_by_node
+        node_timings = dict(client.node_timings)
+        soak_stamps, memory = _soak(client, config, process.pid)
+        half = len(soak_stamps) // 2
+        quarter = max(1, len(memory) // 4)
+        paced = _stats(client.latencies(paced_stamps))
+        return LatencyResult(
+            weights=config.weights or str(default_weights_path()),
+            backend=config.backend,
+            precision=config.precision,
+            input_size=input_size,
+            image_size=(int(scenes[0][1].shape[1]), int(scenes[0][1].shape[0])),
+            threads=config.threads,
+            forward_ms=forward_ms,
+            paced=paced,
+            paced_sent=len(paced_stamps),
+            paced_ratio_to_forward=paced.median_ms / forward_ms,
+            soak_rate_hz=config.soak_rate_hz,
+            soak_sent=len(soak_stamps),
+            soak=_stats(client.latencies(soak_stamps)),
+            soak_first_half=_stats(client.latencies(soak_stamps[:half])),
+            soak_second_half=_stats(client.latencies(soak_stamps[half:])),
+            soak_skipped_by_node=client.skipped_by_node - skipped_before,
+            node_timings=node_timings,
+            memory_mib=tuple(memory),
+            memory_growth_mib=memory[-1] - memory[min(quarter, len(memory) - 1)],
+        )
+    finally:
+        client.close()
+        rclpy.shutdown(context=context)
+        _stop(process)
+        if log_path is not None:
+            log.close()
+
+
+def format_report(result: LatencyResult) -> str:
+    """The figures of one run as a few lines of text."""
+
+    def line(name: str, stats: LatencyStats, sent: int) -> str:
+        return (
+            f"{name:<22} {stats.answered:>4} of {sent:<5} answered   median {stats.median_ms:7.1f} ms   "
+            f"p95 {stats.p95_ms:7.1f} ms   max {stats.max_ms:7.1f} ms"
+        )
+
+    w, h = result.image_size
+    half = result.soak_sent // 2
+    return "\n".join(
+        [
+            f"detector end to end: {w}x{h} rgb8 + 32FC1 published here -> /grasp_pose received here",
+            f"weights {result.weights} ({result.input_size} px input), backend {result.backend}-{result.precision}, "
+            f"{result.threads} threads",
+            f"model forward (same network, this process): {result.forward_ms:.1f} ms median",
+            line("paced (detector idle)", result.paced, result.paced_sent),
+            f"{'':<22} median / forward = {result.paced_ratio_to_forward:.2f}",
+            *(f"{'':<22} the node's {key}: {value}" for key, value in result.node_timings.items()),
+            line(f"soak at {result.soak_rate_hz:g} Hz", result.soak, result.soak_sent),
+            line("  first half", result.soak_first_half, half),
+            line("  second half", result.soak_second_half, result.soak_sent - half),
+            f"{'':<22} skipped by the node (newest wins): {result.soak_skipped_by_node}",
+            f"detector resident memory (MiB, every {MEMORY_SAMPLE_PERIOD_S:g} s): "
+            + " ".join(f"{m:.0f}" for m in result.memory_mib)
+            + f"; growth after the first quarter {result.memory_growth_mib:+.1f} MiB",
+        ]
+    )
+
+
+def _parser() -> argparse.ArgumentParser:
+    defaults = LatencyConfig()
+    parser = argparse.ArgumentParser(prog="latency_benchmark", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
+    parser.add_argument("--backend", choices=BACKENDS, default=defaults.backend)
+    parser.add_argument("--precision", choices=PRECISIONS, default=defaults.precision)
+    parser.add_argument("--threads", type=int, default=defaults.threads, help="torch threads for the forward timing")
+    parser.add_argument("--forward-repeats", type=int, default=defaults.forward_repeats)
+    parser.add_argument("--paced-frames", type=int, default=defaults.paced_frames)
+    parser.add_argument("--paced-period", type=float, default=defaults.paced_period_s, help="seconds between frames")
+    parser.add_argument("--soak-rate", type=float, default=defaults.soak_rate_hz, help="Hz")
+    parser.add_argument("--soak-seconds", type=float, default=defaults.soak_seconds)
+    parser.add_argument("--log", type=Path, default=None, help="write the detector's output here")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point; exit status 1 with one line when the detector cannot be run."""
+    args = _parser().parse_args(argv)
+    try:
+        config = LatencyConfig(
+            weights=args.weights,
+            backend=args.backend,
+            precision=args.precision,
+            threads=args.threads,
+            forward_repeats=args.forward_repeats,
+            paced_frames=args.paced_frames,
+            paced_period_s=args.paced_period,
+            soak_rate_hz=args.soak_rate,
+            soak_seconds=args.soak_seconds,
+        )
+        result = run_latency_benchmark(config, args.log)
+    except (ValueError, RuntimeError, AegdnError) as err:
+        sys.stderr.write(f"latency_benchmark: {err}\n")
+        return 1
+    sys.stdout.write((json.dumps(asdict(result), indent=2) if args.json else format_report(result)) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""``latency_benchmark``: a real detector process, frames from this one, figures that add up.
+
+The figures themselves are not judged (shared machines); what is checked is that every paced frame set
+comes back, that the soak's accounting is consistent, and that memory was sampled from the detector.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+import torch
+
+from aegdn_core.checkpoint import save_checkpoint
+from aegdn_core.model import ModelConfig, build_model
+from aegdn_ros.latency_benchmark import LatencyConfig, LatencyResult, format_report, main, run_latency_benchmark
+
+TINY_MODEL = ModelConfig(modality="rgbd", dense_layers=2, input_size=96)
+SOAK_SECONDS = 3.0
+
+
+@pytest.fixture(scope="module")
+def tiny_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("latency") / "tiny.safetensors"
+    save_checkpoint(path, build_model(TINY_MODEL), TINY_MODEL)
+    return path
+
+
+@pytest.fixture(scope="module")
+def result(tiny_weights: Path, tmp_path_factory: pytest.TempPathFactory) -> LatencyResult:
+    config = LatencyConfig(
+        weights=str(tiny_weights),
+        forward_repeats=3,
+        paced_frames=6,
+        paced_period_s=0.3,
+        soak_rate_hz=30.0,
+        soak_seconds=SOAK_SECONDS,
+    )
+    log = tmp_path_factory.mktemp("latency_log") / "detector.log"
+    return run_latency_benchmark(config, log)
+
+
+@pytest.mark.slow
+def test_every_paced_frame_set_comes_back_as_a_grasp_pose(result: LatencyResult) -> None:
+    assert result.paced_sent == 6
+    assert result.paced.answered == result.paced_sent
+    assert 0.0 < result.paced.median_ms <= result.paced.p95_ms <= result.paced.max_ms
+
+
+@pytest.mark.slow
+def test_the_ratio_is_the_paced_median_over_the_forward_time_of_the_same_network(result: LatencyResult) -> None:
+    assert result.input_size == TINY_MODEL.input_size
+    assert result.forward_ms > 0.0
+    assert result.paced_ratio_to_forward == pytest.approx(result.paced.median_ms / result.forward_ms)
+    # The node's own timings came from its /diagnostics.
+    assert set(result.node_timings) == {
+        "inference latency",
+        "processing latency",
+        "end-to-end latency (stamp to publish)",
+    }
+
+
+@pytest.mark.slow
+def test_the_soak_accounting_adds_up(result: LatencyResult) -> None:
+    assert result.soak_sent >= SOAK_SECONDS * result.soak_rate_hz * 0.5
+    assert 1 <= result.soak.answered <= result.soak_sent
+    assert result.soak_first_half.answered + result.soak_second_half.answered == result.soak.answered
+    assert result.soak_skipped_by_node >= 0
+    assert result.soak.answered + result.soak_skipped_by_node <= result.soak_sent
+
+
+@pytest.mark.slow
+def test_the_detectors_memory_was_sampled_through_the_soak(result: LatencyResult) -> None:
+    assert len(result.memory_mib) >= SOAK_SECONDS
+    assert all(m > 50.0 for m in result.memory_mib), "a torch process holds more than 50 MiB"
+    assert math.isfinite(result.memory_growth_mib)
+
+
+@pytest.mark.slow
+def test_the_report_names_each_phase(result: LatencyResult) -> None:
+    report = format_report(result)
+    for phrase in ("model forward", "paced (detector idle)", "soak at 30 Hz", "resident memory", "median / forward"):
+        assert phrase in report
+    assert json.loads(json.dumps(asdict(result)))["paced"]["answered"] == result.paced.answered
+
+
+def test_unusable_settings_exit_with_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--soak-rate", "0"]) == 1
+    assert capsys.readouterr().err.strip() == "latency_benchmark: soak_rate_hz must be positive, got 0.0"
+
+
+def test_missing_weights_exit_with_one_line_before_any_detector_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    missing = tmp_path / "missing.safetensors"
+    assert main(["--weights", str(missing)]) == 1
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("latency_benchmark: ")
+    assert f"{missing} does not exist" in error
+    assert "\n" not in error
