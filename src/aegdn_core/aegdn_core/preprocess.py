@@ -224,6 +224,37 @@ def _cut(image: NDArray[np.generic], crop: CropResize) -> NDArray[np.generic]:
     return image[crop.y0 : crop.y0 + crop.size_px, crop.x0 : crop.x0 + crop.size_px]
 
 
+_MIN_VALID_WEIGHT = 1e-3
+"""A resized depth pixel whose sources are valid by less than this share counts as a hole."""
+
+
+def _resize_depth(window: NDArray[np.floating], output_size: int) -> NDArray[np.float32]:
+    """Depth at the network's side, holes filled: resized first, inpainted after, so the costly
+    inpainting runs on the small image (4x fewer pixels for a 360 px crop fed at 180 px).
+
+    The resize is bilinear and normalised by the valid share of its sources, so a hole never pulls
+    its neighbours towards zero or NaN: where all sources are valid it is exactly ``cv2.resize``;
+    where only some are, the weighted mean of the valid ones; where none are, a hole left for
+    :func:`inpaint_depth`.
+    """
+    depth = np.asarray(window, dtype=np.float32)
+    if depth.shape[0] == output_size:
+        return inpaint_depth(depth)
+    size = (output_size, output_size)
+    with np.errstate(invalid="ignore"):
+        valid = ~_invalid_depth_mask(depth)
+    if valid.all():
+        return cv2.resize(np.ascontiguousarray(depth), size, interpolation=cv2.INTER_LINEAR)
+    if not valid.any():
+        raise InputError(f"depth image {depth.shape} has no valid pixel to inpaint from")
+    weight = cv2.resize(valid.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+    total = cv2.resize(np.where(valid, depth, 0.0).astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+    resized = np.full(size, np.nan, dtype=np.float32)
+    sampled = weight > _MIN_VALID_WEIGHT
+    resized[sampled] = total[sampled] / weight[sampled]
+    return inpaint_depth(resized)
+
+
 def _resize(window: NDArray[np.generic], output_size: int, interpolation: int) -> NDArray[np.generic]:
     if window.shape[0] == output_size:
         return window.copy()
@@ -242,9 +273,10 @@ def prepare_input(
     allowed (NaN, inf or <= 0). ``S = crop.output_size``; ``C`` is 1, 3 or 4 for ``depth``,
     ``rgb`` and ``rgbd``. An array the modality does not use may be None; if given, it is
     still checked. Colour is resized with ``INTER_AREA`` (the right filter for shrinking).
-    Depth is inpainted on the crop first and then resized with ``INTER_LINEAR``: after
-    inpainting no hole can bleed into its neighbours, and unlike nearest-neighbour it does not
-    alias when the crop is shrunk (Jacquard 1024 -> 300); the inputs are never modified.
+    Depth is resized with ``INTER_LINEAR`` normalised by the valid share of the source pixels
+    (so no hole bleeds into its neighbours, and unlike nearest-neighbour it does not alias when
+    the crop is shrunk, Jacquard 1024 -> 300), then the remaining holes are inpainted at the
+    network's side; the inputs are never modified.
     """
     channels_for_modality(modality)  # rejects an unknown modality before anything else
     needs_depth = modality in ("depth", "rgbd")
@@ -278,9 +310,7 @@ def prepare_input(
 
     planes: list[NDArray[np.float32]] = []
     if needs_depth and depth_array is not None:
-        filled = inpaint_depth(_cut(depth_array, crop))
-        resized = _resize(filled, crop.output_size, cv2.INTER_LINEAR)
-        planes.append(normalize_depth(resized)[np.newaxis])
+        planes.append(normalize_depth(_resize_depth(_cut(depth_array, crop), crop.output_size))[np.newaxis])
     if needs_rgb and rgb_array is not None:
         resized_rgb = _resize(_cut(rgb_array, crop), crop.output_size, cv2.INTER_AREA)
         planes.append(normalize_rgb(resized_rgb))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -236,6 +237,43 @@ def test_depth_channel_of_a_cropped_plane_matches_the_plane() -> None:
     prepared = prepare_input(None, depth, crop, "depth")
     window = depth[50:350, 100:400]
     np.testing.assert_allclose(prepared[0], window - window.mean(), atol=1e-5)
+
+
+def _prepared_depth_m(depth: np.ndarray, crop: CropResize) -> np.ndarray:
+    """The depth channel in metres again (prepare_input removes the mean; every value here is unclipped)."""
+    return prepare_input(None, depth, crop, "depth")[0]
+
+
+def test_a_shrunk_depth_crop_without_holes_is_exactly_the_bilinear_resize() -> None:
+    depth = tilted_plane_m(480, 640) + np.random.default_rng(RNG_SEED).normal(0, 0.002, (480, 640)).astype(np.float32)
+    crop = center_crop(480, 640, 360, 180)
+    window = depth[crop.y0 : crop.y0 + 360, crop.x0 : crop.x0 + 360]
+    expected = cv2.resize(window, (180, 180), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_allclose(_prepared_depth_m(depth, crop), expected - expected.mean(), atol=1e-6)
+
+
+def test_a_hole_beside_a_step_pulls_neither_side_of_the_step_when_shrunk() -> None:
+    # Table at 0.70 m, a box top at 0.60 m on the right half, a hole of zeros along the step.
+    depth = np.full((360, 360), 0.70, dtype=np.float32)
+    depth[:, 180:] = 0.60
+    depth[:, 170:190] = 0.0
+    prepared = _prepared_depth_m(depth, CropResize(0, 0, 360, 180))
+    reference = 0.70 - prepared[:, 0].mean()  # the table column, to undo the mean removal
+    shifted = prepared + reference
+    # Every network pixel whose sources include a valid one keeps a real depth: the table's or the box's.
+    np.testing.assert_allclose(shifted[:, :85], 0.70, atol=1e-5)
+    np.testing.assert_allclose(shifted[:, 95:], 0.60, atol=1e-5)
+    # The filled hole lies between the two sides, never beyond them (no zero or NaN leaked in).
+    assert np.all((shifted >= 0.60 - 1e-5) & (shifted <= 0.70 + 1e-5))
+
+
+def test_holes_are_filled_at_the_network_side_as_well_as_at_the_crop_side() -> None:
+    depth = tilted_plane_m(480, 640)
+    depth[200:260, 250:330] = np.nan
+    crop = center_crop(480, 640, 360, 180)
+    window = tilted_plane_m(480, 640)[crop.y0 : crop.y0 + 360, crop.x0 : crop.x0 + 360]
+    expected = cv2.resize(window, (180, 180), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_allclose(_prepared_depth_m(depth, crop), expected - expected.mean(), atol=1e-4)
 
 
 def test_prepare_input_leaves_its_inputs_alone() -> None:
