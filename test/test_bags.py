@@ -9,7 +9,6 @@ bag with the same weights and parameters.
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import threading
 import time
@@ -36,6 +35,7 @@ from aegdn_ros.bag_io import CAMERA_TOPICS, COLOR_TOPIC, DEPTH_TOPIC, BagReader
 from aegdn_ros.conversions import depth_to_metres, time_to_ns
 from aegdn_ros.detector import load_detector
 from aegdn_ros.offline_detect import detect_bag, grasp_array_record, offline_config
+from aegdn_ros.processes import stop_process
 from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
 from grasp_sim_bridge.make_sample_bags import SAMPLE_BAGS, SampleBag, record_command, sample_bridge_command
 
@@ -55,7 +55,6 @@ PROCESSED_FRACTION = 0.8
 STARTUP_TIMEOUT_S = 120.0
 REPLAY_TIMEOUT_S = 120.0
 SETTLE_S = 2.0
-STOP_TIMEOUT_S = 15.0
 
 
 def _hand_camera() -> list[float]:
@@ -208,13 +207,7 @@ def detector_and_listener(
     finally:
         listener.close()
         rclpy.shutdown(context=context)
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-            try:
-                process.wait(timeout=STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+        stop_process(process)
 
 
 @pytest.fixture(scope="module")

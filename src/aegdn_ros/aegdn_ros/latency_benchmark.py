@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -53,6 +52,7 @@ from aegdn_core.preprocess import prepare_input
 from aegdn_ros.bag_io import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GRASP_POSE_TOPIC
 from aegdn_ros.conversions import array_to_image, ns_to_time, time_to_ns
 from aegdn_ros.detector_params import default_values
+from aegdn_ros.processes import stop_process
 
 __all__ = ["LatencyConfig", "LatencyResult", "format_report", "main", "run_latency_benchmark"]
 
@@ -72,7 +72,6 @@ WARM_UP_FRAME_SETS = 3
 MEMORY_SAMPLE_PERIOD_S = 1.0
 SCENE_COUNT = 8
 DRAIN_S = 2.0
-STOP_TIMEOUT_S = 15.0
 
 
 @dataclass(frozen=True)
@@ -256,16 +255,6 @@ def _detector_command(config: LatencyConfig) -> list[str]:
     return command
 
 
-def _stop(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-
-
 def _paced(client: _Client, config: LatencyConfig) -> list[int]:
     for _ in range(WARM_UP_FRAME_SETS):
         client.publish()
@@ -341,7 +330,7 @@ def run_latency_benchmark(config: LatencyConfig, log_path: Path | None = None) -
     finally:
         client.close()
         rclpy.shutdown(context=context)
-        _stop(process)
+        stop_process(process)
         if log_path is not None:
             log.close()
 

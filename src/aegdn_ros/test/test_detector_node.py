@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import signal
 import subprocess
 import threading
 import time
@@ -42,6 +41,7 @@ from aegdn_core.checkpoint import save_checkpoint
 from aegdn_core.model import ModelConfig, build_model
 from aegdn_interfaces.msg import GraspArray
 from aegdn_interfaces.srv import Detect
+from aegdn_ros.processes import stop_process
 
 PARAMS_FILE = Path(__file__).resolve().parents[1] / "config" / "detector.yaml"
 TINY_MODEL = ModelConfig(modality="rgbd", dense_layers=2, input_size=96)
@@ -358,17 +358,6 @@ def _tiny_weights(directory: Path) -> Path:
     return path
 
 
-def _stop(process: subprocess.Popen) -> int:
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=15)
-    return process.returncode
-
-
 @pytest.fixture(scope="module")
 def detector(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Detector]:
     directory = tmp_path_factory.mktemp("detector")
@@ -402,8 +391,8 @@ def detector(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Detector]:
         assert harness.wait_for_detector(timeout_s=WAIT_S), "the detector's topics were not discovered"
         yield Detector(process, log, harness, without_weights, missing)
     finally:
-        _stop(without_weights)
-        _stop(process)
+        stop_process(without_weights)
+        stop_process(process)
         if harness is not None:
             harness.close()
         rclpy.try_shutdown(context=context)
@@ -704,7 +693,7 @@ def test_the_detect_service_gives_up_after_its_timeout_without_frames(detector: 
 
 
 def test_the_node_stops_cleanly_on_ctrl_c_without_a_traceback(detector: Detector) -> None:
-    assert _stop(detector.process) == 0
+    assert stop_process(detector.process) == 0
     assert "Traceback" not in detector.log.text()
 
 

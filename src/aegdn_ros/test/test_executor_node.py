@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import subprocess
 import threading
 import time
@@ -34,6 +33,7 @@ from aegdn_interfaces.msg import Grasp, GraspArray
 from aegdn_interfaces.srv import ExecuteGrasp, GetGraspOutcome, MoveHand, PickObjects, SetGripper
 from aegdn_ros.conversions import matrix_to_pose, ns_to_time, pose_to_matrix
 from aegdn_ros.executor import EXECUTOR_PARAMETERS, executor_config_from_values
+from aegdn_ros.processes import stop_process
 
 OBSERVATION = np.array([[1.0, 0, 0, 0.435], [0, -1.0, 0, 0], [0, 0, -1.0, 0.54], [0, 0, 0, 1.0]])
 GRASP_POINT_M = (0.5, 0.05, 0.04)
@@ -189,12 +189,7 @@ def harness(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Harness]:
     try:
         yield Harness(arm, client, log_path)
     finally:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+        stop_process(process)
         executor.shutdown()
         arm.destroy_node()
         client.destroy_node()
@@ -350,8 +345,7 @@ def test_a_missing_arm_service_ends_the_pick_with_its_name(harness: Harness) -> 
     try:
         response = harness.call(PickObjects, "/executor_without_arm/pick", PickObjects.Request())
     finally:
-        process.send_signal(signal.SIGINT)
-        process.wait(timeout=15)
+        stop_process(process)
     (attempt,) = response.attempts
     assert attempt.stage == "observe"
     assert not attempt.executed

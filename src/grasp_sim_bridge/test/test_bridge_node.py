@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import threading
 import time
@@ -26,6 +25,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 from aegdn_core.errors import InputError
 from aegdn_interfaces.srv import GetGraspOutcome, MoveHand, ResetScene, SetGripper
 from aegdn_ros.conversions import depth_to_metres, matrix_to_pose, pose_to_matrix, time_to_ns
+from aegdn_ros.processes import stop_process
 from grasp_sim_bridge.bridge import BRIDGE_PARAMETERS, bridge_config_from_values
 from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.world import observation_hand_pose
@@ -118,12 +118,7 @@ def recorder() -> Iterator[Recorder]:
             time.sleep(0.1)
         yield node
     finally:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+        stop_process(process, timeout_s=20.0)
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
