@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +29,16 @@ from aegdn_core.errors import InputError
 from aegdn_core.model import INPUT_SIZE_MULTIPLE_PX, ModelConfig
 from aegdn_core.pipeline import DetectorConfig, default_weights_path
 from aegdn_core.postprocess import PostprocessConfig
+from aegdn_ros.param_values import (
+    ParameterError,
+    read_choice,
+    read_flag,
+    read_integer,
+    read_integers,
+    read_number,
+    read_numbers,
+    read_string,
+)
 
 __all__ = [
     "MODALITIES",
@@ -57,10 +67,6 @@ _MAX_IMAGE_SIDE_PX = 8192
 _LOWEST_QUALITY_THRESHOLD = -1e9
 
 ParameterValue = bool | int | float | str | list[int] | list[float]
-
-
-class ParameterError(ValueError):
-    """A parameter value the detector cannot use; the message names the parameter."""
 
 
 @dataclass(frozen=True)
@@ -339,46 +345,17 @@ def parameter_values(node: Node) -> dict[str, Any]:
 
 
 def _number(values: Mapping[str, Any], name: str) -> float:
-    value = values[name]
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ParameterError(f"parameter {name!r} must be a finite number, got {value!r}")
-    spec = _SPECS_BY_NAME[name]
-    if spec.float_range is not None and not spec.float_range[0] <= value <= spec.float_range[1]:
-        low, high = spec.float_range
-        raise ParameterError(f"parameter {name!r} must lie in [{low}, {high}], got {value}")
-    return float(value)
+    low, high = _SPECS_BY_NAME[name].float_range or (-math.inf, math.inf)
+    return read_number(values, name, low, high)
 
 
 def _integer(values: Mapping[str, Any], name: str) -> int:
-    value = values[name]
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ParameterError(f"parameter {name!r} must be an integer, got {value!r}")
-    spec = _SPECS_BY_NAME[name]
-    if spec.integer_range is not None:
-        low, high, step = spec.integer_range
-        if not (low <= value <= high and (value - low) % step == 0):
-            raise ParameterError(f"parameter {name!r} must lie in [{low}, {high}] in steps of {step}, got {value}")
-    return value
-
-
-def _integers(values: Mapping[str, Any], name: str, length: int) -> tuple[int, ...]:
-    value = values[name]
-    items = list(value) if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str) else None
-    if items is None or len(items) != length or any(isinstance(v, bool) or not isinstance(v, int) for v in items):
-        raise ParameterError(f"parameter {name!r} must be {length} integers, got {value!r}")
-    return tuple(int(v) for v in items)
+    low, high, step = _SPECS_BY_NAME[name].integer_range  # type: ignore[misc]  # every integer spec has one
+    return read_integer(values, name, low, high, step)
 
 
 def _pose(values: Mapping[str, Any], name: str) -> tuple[float, ...]:
-    value = values[name]
-    items = list(value) if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str) else None
-    if (
-        items is None
-        or len(items) != _POSE_LENGTH
-        or any(isinstance(v, bool) or not isinstance(v, int | float) for v in items)
-    ):
-        raise ParameterError(f"parameter {name!r} must be [x, y, z, qx, qy, qz, qw] (7 numbers), got {value!r}")
-    pose = tuple(float(v) for v in items)
+    pose = read_numbers(values, name, _POSE_LENGTH, "[x, y, z, qx, qy, qz, qw]")
     try:
         matrix_from_xyz_quat(pose)
     except InputError as err:
@@ -386,29 +363,8 @@ def _pose(values: Mapping[str, Any], name: str) -> tuple[float, ...]:
     return pose
 
 
-def _choice(values: Mapping[str, Any], name: str, allowed: Sequence[str]) -> str:
-    value = values[name]
-    if not isinstance(value, str) or value not in allowed:
-        raise ParameterError(f"parameter {name!r} must be one of {list(allowed)}, got {value!r}")
-    return value
-
-
-def _string(values: Mapping[str, Any], name: str) -> str:
-    value = values[name]
-    if not isinstance(value, str):
-        raise ParameterError(f"parameter {name!r} must be a string, got {value!r}")
-    return value
-
-
-def _flag(values: Mapping[str, Any], name: str) -> bool:
-    value = values[name]
-    if not isinstance(value, bool):
-        raise ParameterError(f"parameter {name!r} must be true or false, got {value!r}")
-    return value
-
-
 def _roi(values: Mapping[str, Any]) -> tuple[int, int, int, int] | None:
-    x, y, width, height = _integers(values, "roi", 4)
+    x, y, width, height = read_integers(values, "roi", 4)
     if min(x, y, width, height) < 0:
         raise ParameterError(f"parameter 'roi' must be non-negative [x, y, width, height], got {[x, y, width, height]}")
     return None if width == 0 or height == 0 else (x, y, width, height)
@@ -422,18 +378,18 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
     missing = sorted(set(_SPECS_BY_NAME) - set(values))
     if missing:
         raise ParameterError(f"missing parameters: {missing}")
-    device = _string(values, "device")
+    device = read_string(values, "device")
     if not _DEVICE_PATTERN.fullmatch(device):
         raise ParameterError(f"parameter 'device' must be cpu, cuda or cuda:N, got {device!r}")
-    backend = _choice(values, "backend", BACKENDS)
-    precision = _choice(values, "precision", PRECISIONS)
-    base_frame = _string(values, "base_frame")
+    backend = read_choice(values, "backend", BACKENDS)
+    precision = read_choice(values, "precision", PRECISIONS)
+    base_frame = read_string(values, "base_frame")
     if not base_frame:
         raise ParameterError("parameter 'base_frame' must not be empty")
-    offset_x, offset_y = _integers(values, "crop_offset", 2)
+    offset_x, offset_y = read_integers(values, "crop_offset", 2)
     config = DetectorNodeConfig(
-        weights=_string(values, "weights"),
-        modality=_choice(values, "modality", ("", *MODALITIES)),
+        weights=read_string(values, "weights"),
+        modality=read_choice(values, "modality", ("", *MODALITIES)),
         device=device,
         backend=backend,
         precision=precision,
@@ -448,9 +404,9 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         ignore_border_px=_integer(values, "ignore_border"),
         sync_slop_s=_number(values, "sync_slop"),
         qos_depth=_integer(values, "qos_depth"),
-        qos_reliability=_choice(values, "qos_reliability", QOS_RELIABILITIES),
-        publish_debug_image=_flag(values, "publish_debug_image"),
-        eye_in_hand=_flag(values, "eye_in_hand"),
+        qos_reliability=read_choice(values, "qos_reliability", QOS_RELIABILITIES),
+        publish_debug_image=read_flag(values, "publish_debug_image"),
+        eye_in_hand=read_flag(values, "eye_in_hand"),
         hand_camera_transform=_pose(values, "hand_camera_transform"),
         base_camera_transform=_pose(values, "base_camera_transform"),
         base_frame=base_frame,

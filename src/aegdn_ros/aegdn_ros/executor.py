@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,7 +45,7 @@ from aegdn_interfaces.srv import ExecuteGrasp, GetGraspOutcome, MoveHand, PickOb
 from aegdn_ros.conversions import matrix_to_pose, pose_to_matrix, time_to_ns
 from aegdn_ros.errors import ConversionError
 from aegdn_ros.node_runner import run_node
-from aegdn_ros.param_values import read_flag, read_integer
+from aegdn_ros.param_values import read_flag, read_integer, read_number, read_numbers, read_string
 from aegdn_ros.pick_planning import GraspTarget, PickConfig, PickPlan, check_grasp, plan_pick, select_grasp
 
 __all__ = [
@@ -160,63 +160,35 @@ class ExecutorConfig:
         return matrix_from_xyz_quat(self.observation_pose)
 
 
-def _number(values: Mapping[str, Any], name: str, low: float = -math.inf, high: float = math.inf) -> float:
-    value = values[name]
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise InputError(f"parameter {name!r} must be a finite number, got {value!r}")
-    if not low <= value <= high:
-        raise InputError(f"parameter {name!r} must lie in [{low}, {high}], got {value}")
-    return float(value)
-
-
-def _numbers(values: Mapping[str, Any], name: str, length: int) -> tuple[float, ...]:
-    value = values[name]
-    items = list(value) if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str) else None
-    if (
-        items is None
-        or len(items) != length
-        or any(isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) for v in items)
-    ):
-        raise InputError(f"parameter {name!r} must be {length} finite numbers, got {value!r}")
-    return tuple(float(v) for v in items)
-
-
-def _string(values: Mapping[str, Any], name: str, allow_empty: bool = False) -> str:
-    value = values[name]
-    if not isinstance(value, str) or not (value or allow_empty):
-        raise InputError(f"parameter {name!r} must be a non-empty string, got {value!r}")
-    return value
-
-
 def executor_config_from_values(values: Mapping[str, Any]) -> ExecutorConfig:
     """Check a complete set of parameter values; an :class:`InputError` names the parameter at fault. Pure."""
     missing = sorted(_PARAMETER_NAMES - set(values))
     if missing:
         raise InputError(f"missing executor parameters: {missing}")
-    mode = _string(values, "mode")
+    mode = read_string(values, "mode", allow_empty=False)
     if mode not in MODES:
         raise InputError(f"parameter 'mode' must be one of {list(MODES)}, got {mode!r}")
-    observation_pose = _numbers(values, "observation_pose", _POSE_LENGTH)
+    observation_pose = read_numbers(values, "observation_pose", _POSE_LENGTH)
     try:
         matrix_from_xyz_quat(observation_pose)
     except InputError as err:
         raise InputError(f"parameter 'observation_pose': {err}") from err
-    low = _numbers(values, "workspace_min", 3)
-    high = _numbers(values, "workspace_max", 3)
+    low = read_numbers(values, "workspace_min", 3)
+    high = read_numbers(values, "workspace_max", 3)
     pick = PickConfig(
         workspace_min_m=(low[0], low[1], low[2]),
         workspace_max_m=(high[0], high[1], high[2]),
-        max_opening_m=_number(values, "max_opening_m", 0.0),
-        opening_margin_m=_number(values, "opening_margin_m", 0.0),
-        opening_overshoot_m=_number(values, "opening_overshoot_m", 0.0),
-        min_quality=_number(values, "min_quality"),
-        max_approach_tilt_rad=math.radians(_number(values, "max_approach_tilt_deg", 0.0, 90.0)),
-        max_reach_m=_number(values, "max_reach_m", 0.0),
-        tool_offset_m=_number(values, "tool_offset_m", 0.0),
-        grasp_depth_offset_m=_number(values, "grasp_depth_offset_m", 0.0),
-        min_grasp_z_m=_number(values, "min_grasp_z_m"),
-        pregrasp_distance_m=_number(values, "pregrasp_distance_m", 0.0),
-        lift_distance_m=_number(values, "lift_distance_m", 0.0),
+        max_opening_m=read_number(values, "max_opening_m", 0.0),
+        opening_margin_m=read_number(values, "opening_margin_m", 0.0),
+        opening_overshoot_m=read_number(values, "opening_overshoot_m", 0.0),
+        min_quality=read_number(values, "min_quality"),
+        max_approach_tilt_rad=math.radians(read_number(values, "max_approach_tilt_deg", 0.0, 90.0)),
+        max_reach_m=read_number(values, "max_reach_m", 0.0),
+        tool_offset_m=read_number(values, "tool_offset_m", 0.0),
+        grasp_depth_offset_m=read_number(values, "grasp_depth_offset_m", 0.0),
+        min_grasp_z_m=read_number(values, "min_grasp_z_m"),
+        pregrasp_distance_m=read_number(values, "pregrasp_distance_m", 0.0),
+        lift_distance_m=read_number(values, "lift_distance_m", 0.0),
     )
     return ExecutorConfig(
         pick=pick,
@@ -224,15 +196,15 @@ def executor_config_from_values(values: Mapping[str, Any]) -> ExecutorConfig:
         max_picks=read_integer(values, "max_picks", 1),
         max_consecutive_failures=read_integer(values, "max_consecutive_failures", 1),
         observation_pose=observation_pose,
-        settle_time_s=_number(values, "settle_time", 0.0),
-        observation_timeout_s=_number(values, "observation_timeout", 0.0),
-        motion_timeout_s=_number(values, "motion_timeout", 0.0),
-        service_timeout_s=_number(values, "service_timeout", 0.0),
-        base_frame=_string(values, "base_frame"),
-        grasps_topic=_string(values, "grasps_topic"),
-        move_hand_service=_string(values, "move_hand_service"),
-        gripper_service=_string(values, "gripper_service"),
-        outcome_service=_string(values, "outcome_service", allow_empty=True),
+        settle_time_s=read_number(values, "settle_time", 0.0),
+        observation_timeout_s=read_number(values, "observation_timeout", 0.0),
+        motion_timeout_s=read_number(values, "motion_timeout", 0.0),
+        service_timeout_s=read_number(values, "service_timeout", 0.0),
+        base_frame=read_string(values, "base_frame", allow_empty=False),
+        grasps_topic=read_string(values, "grasps_topic", allow_empty=False),
+        move_hand_service=read_string(values, "move_hand_service", allow_empty=False),
+        gripper_service=read_string(values, "gripper_service", allow_empty=False),
+        outcome_service=read_string(values, "outcome_service"),
         autostart=read_flag(values, "autostart"),
     )
 

@@ -48,7 +48,7 @@ from aegdn_interfaces.srv import GetGraspOutcome, MoveHand, ResetScene, SetGripp
 from aegdn_ros.conversions import array_to_image, matrix_to_pose, ns_to_time, pose_to_matrix
 from aegdn_ros.errors import ConversionError
 from aegdn_ros.node_runner import run_node
-from aegdn_ros.param_values import read_flag, read_integer
+from aegdn_ros.param_values import read_choice, read_flag, read_integer, read_number, read_string
 from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.frames import FINGERTIP_CENTRE_IN_HAND_M
 from grasp_sim_bridge.records import Frame
@@ -159,49 +159,28 @@ class BridgeConfig:
     sim: SimConfig
 
 
-def _number(values: Mapping[str, Any], name: str, low: float, high: float) -> float:
-    value = values[name]
-    if isinstance(value, bool) or not isinstance(value, int | float) or not low <= value <= high:
-        raise InputError(f"parameter {name!r} must be a number in [{low}, {high}], got {value!r}")
-    return float(value)
-
-
-def _choice(values: Mapping[str, Any], name: str, choices: tuple[str, ...]) -> str:
-    value = values[name]
-    if value not in choices:
-        raise InputError(f"parameter {name!r} must be one of {', '.join(choices)}, got {value!r}")
-    return str(value)
-
-
-def _frame(values: Mapping[str, Any], name: str) -> str:
-    value = values[name]
-    if not isinstance(value, str) or not value:
-        raise InputError(f"parameter {name!r} must be a non-empty frame name, got {value!r}")
-    return value
-
-
 def bridge_config_from_values(values: Mapping[str, Any]) -> BridgeConfig:
     """Check every parameter value and build the config; an :class:`InputError` names the parameter."""
     sim = SimConfig(
         image_width_px=read_integer(values, "image_width", 1),
         image_height_px=read_integer(values, "image_height", 1),
-        vertical_fov_deg=_number(values, "vertical_fov_deg", 1.0, 170.0),
-        renderer=_choice(values, "renderer", _RENDERERS),  # type: ignore[arg-type]
+        vertical_fov_deg=read_number(values, "vertical_fov_deg", 1.0, 170.0),
+        renderer=read_choice(values, "renderer", _RENDERERS),  # type: ignore[arg-type]
         randomize_appearance=read_flag(values, "randomize_appearance"),
-        depth_noise_std_m=_number(values, "depth_noise_std", 0.0, 1.0),
-        hold_time_s=_number(values, "hold_time", 0.0, 60.0),
+        depth_noise_std_m=read_number(values, "depth_noise_std", 0.0, 1.0),
+        hold_time_s=read_number(values, "hold_time", 0.0, 60.0),
     )
     return BridgeConfig(
-        frame_rate_hz=_number(values, "frame_rate", 0.1, 60.0),
-        clock_rate_hz=_number(values, "clock_rate", 1.0, 1000.0),
+        frame_rate_hz=read_number(values, "frame_rate", 0.1, 60.0),
+        clock_rate_hz=read_number(values, "clock_rate", 1.0, 1000.0),
         render_only_when_subscribed=read_flag(values, "render_only_when_subscribed"),
         seed=read_integer(values, "seed", 0),
         object_count=read_integer(values, "object_count", 0),
-        split=_choice(values, "split", _SPLITS),
+        split=read_choice(values, "split", _SPLITS),
         remove_held_objects=read_flag(values, "remove_held_objects"),
-        base_frame=_frame(values, "base_frame"),
-        camera_frame=_frame(values, "camera_frame"),
-        image_reliability=_choice(values, "image_qos_reliability", _RELIABILITIES),
+        base_frame=read_string(values, "base_frame", allow_empty=False),
+        camera_frame=read_string(values, "camera_frame", allow_empty=False),
+        image_reliability=read_choice(values, "image_qos_reliability", _RELIABILITIES),
         sim=sim,
     )
 

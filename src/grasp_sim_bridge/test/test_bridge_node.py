@@ -244,7 +244,7 @@ def test_an_unusable_parameter_stops_the_bridge_with_one_fatal_line() -> None:
         capture_output=True, text=True, timeout=60, check=False,
     )  # fmt: skip
     assert result.returncode == 1
-    assert "cannot start: parameter 'split' must be one of test, train" in result.stderr
+    assert "cannot start: parameter 'split' must be one of ['test', 'train']" in result.stderr
 
 
 DEFAULTS = {parameter.name: parameter.default for parameter in BRIDGE_PARAMETERS}
@@ -259,11 +259,11 @@ def test_the_default_parameters_make_a_valid_config() -> None:
 @pytest.mark.parametrize(
     ("name", "value", "message"),
     [
-        ("frame_rate", 0.0, "parameter 'frame_rate' must be a number in"),
+        ("frame_rate", 0.0, r"parameter 'frame_rate' must lie in \[0.1, 60.0\], got 0.0"),
         ("seed", -1, "parameter 'seed' must be an integer >= 0"),
-        ("renderer", "vulkan", "parameter 'renderer' must be one of auto, egl, tiny"),
+        ("renderer", "vulkan", r"parameter 'renderer' must be one of \['auto', 'egl', 'tiny'\]"),
         ("remove_held_objects", "yes", "parameter 'remove_held_objects' must be true or false"),
-        ("base_frame", "", "parameter 'base_frame' must be a non-empty frame name"),
+        ("base_frame", "", "parameter 'base_frame' must be a non-empty string"),
         ("image_width", 0, "parameter 'image_width' must be an integer >= 1"),
     ],
 )
