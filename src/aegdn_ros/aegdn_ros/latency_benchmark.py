@@ -255,6 +255,15 @@ def _detector_command(config: LatencyConfig) -> list[str]:
     return command
 
 
+def _node_pid(pid: int) -> int:
+    """The detector's own pid: our ``ros2`` stand-in execs the node, ros2cli's ``ros2 run`` starts it as a child."""
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return pid
+    return _node_pid(int(children[0])) if children else pid
+
+
 def _paced(client: _Client, config: LatencyConfig) -> list[int]:
     for _ in range(WARM_UP_FRAME_SETS):
         client.publish()
@@ -302,7 +311,7 @@ def run_latency_benchmark(config: LatencyConfig, log_path: Path | None = None) -
         time.sleep(DRAIN_S)
         skipped_before = client.skipped_by_node
         node_timings = dict(client.node_timings)
-        soak_stamps, memory = _soak(client, config, process.pid)
+        soak_stamps, memory = _soak(client, config, _node_pid(process.pid))
         half = len(soak_stamps) // 2
         quarter = max(1, len(memory) // 4)
         paced = _stats(client.latencies(paced_stamps))

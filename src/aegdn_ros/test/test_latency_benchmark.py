@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
+import subprocess
+import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -16,7 +20,14 @@ import torch
 
 from aegdn_core.checkpoint import save_checkpoint
 from aegdn_core.model import ModelConfig, build_model
-from aegdn_ros.latency_benchmark import LatencyConfig, LatencyResult, format_report, main, run_latency_benchmark
+from aegdn_ros.latency_benchmark import (
+    LatencyConfig,
+    LatencyResult,
+    _node_pid,
+    format_report,
+    main,
+    run_latency_benchmark,
+)
 
 TINY_MODEL = ModelConfig(modality="rgbd", dense_layers=2, input_size=96)
 SOAK_SECONDS = 3.0
@@ -102,3 +113,21 @@ def test_missing_weights_exit_with_one_line_before_any_detector_starts(
     assert error.startswith("latency_benchmark: ")
     assert f"{missing} does not exist" in error
     assert "\n" not in error
+
+
+def test_the_memory_is_read_from_the_node_not_from_a_ros2_run_wrapper_around_it() -> None:
+    wrapper = subprocess.Popen(["bash", "-c", "sleep 30 & wait"])
+    child = wrapper.pid
+    try:
+        deadline = time.monotonic() + 10.0
+        while _node_pid(wrapper.pid) == wrapper.pid and time.monotonic() < deadline:
+            time.sleep(0.05)
+        child = _node_pid(wrapper.pid)
+        assert child != wrapper.pid
+        assert Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")[0] == b"sleep"
+        assert _node_pid(child) == child
+    finally:
+        if child != wrapper.pid:
+            os.kill(child, signal.SIGKILL)
+        wrapper.kill()
+        wrapper.wait()
