@@ -100,6 +100,7 @@ def _train_command(args: argparse.Namespace) -> int:
         input_size=args.input_size,
         hourglass=args.hourglass,
         pose_loss_on_grasps_only=args.pose_loss_on_grasps_only,
+        angle_weight=args.angle_weight,
         epochs=args.epochs,
         batch_size=args.batch_size,
         learning_rate=args.lr,
@@ -145,6 +146,9 @@ def _add_train_parser(subparsers: Any) -> None:
         "--pose-loss-on-grasps-only",
         action="store_true",
         help="angle and width MSE over labelled grasp pixels only (for sparse labels; see LossConfig)",
+    )
+    parser.add_argument(
+        "--angle-weight", type=float, default=d.angle_weight, help="factor on the cos 2θ and sin 2θ terms (paper: 1)"
     )
     parser.add_argument(
         "--attention", action=argparse.BooleanOptionalAction, default=d.attention, help="spatial and channel attention"

@@ -81,6 +81,8 @@ class LossConfig:
     hourglass: bool = True
     pose_loss_on_grasps_only: bool = False
     giou_weight: float = 1.0
+    angle_weight: float = 1.0
+    """Factor on the cos 2θ and sin 2θ MSEs in ``total`` (1 in SPEC §3; the terms are reported unweighted)."""
     samples_per_image: int = 16
     width_scale_px: float = WIDTH_SCALE_PX
     jaw_to_opening_ratio: float = 0.5
@@ -88,6 +90,8 @@ class LossConfig:
     def __post_init__(self) -> None:
         if not math.isfinite(self.giou_weight) or self.giou_weight < 0:
             raise InputError(f"giou_weight must be finite and >= 0, got {self.giou_weight}")
+        if not math.isfinite(self.angle_weight) or self.angle_weight < 0:
+            raise InputError(f"angle_weight must be finite and >= 0, got {self.angle_weight}")
         if self.samples_per_image < 1:
             raise InputError(f"samples_per_image must be >= 1, got {self.samples_per_image}")
         if not math.isfinite(self.width_scale_px) or self.width_scale_px <= 0:
@@ -416,7 +420,7 @@ def aegdn_loss(
         cos2, sin2, width = (
             torch.nn.functional.mse_loss(p, t) for p, t in zip(prediction[1:], targets[1:], strict=True)
         )
-    total = quality + cos2 + sin2 + width
+    total = quality + config.angle_weight * (cos2 + sin2) + width
     if not config.hourglass:
         giou = prediction[0].new_zeros(())
         return LossTerms(total, quality, cos2, sin2, width, giou)

@@ -236,13 +236,27 @@ def _misaligned_prediction(targets: tuple[torch.Tensor, ...]) -> tuple[torch.Ten
 def test_loss_terms_are_scalars_and_total_is_their_weighted_sum() -> None:
     targets, truth = _batch([[TRUTH], [TRUTH]])
     prediction = _misaligned_prediction(targets)
-    config = LossConfig(giou_weight=2.0)
+    config = LossConfig(giou_weight=2.0, angle_weight=3.0)
     terms = aegdn_loss(prediction, targets, truth, config)
     assert isinstance(terms, LossTerms)
     assert all(term.shape == () for term in terms)
-    expected = terms.quality + terms.cos2 + terms.sin2 + terms.width + 2.0 * terms.giou
+    expected = terms.quality + 3.0 * (terms.cos2 + terms.sin2) + terms.width + 2.0 * terms.giou
     torch.testing.assert_close(terms.total, expected)
     assert terms.giou > 0.0
+    assert terms.cos2 > 0.0
+
+
+def test_the_angle_weight_scales_only_the_angle_gradient() -> None:
+    targets, truth = _batch([[TRUTH]])
+    gradients = {}
+    for weight in (1.0, 3.0):
+        prediction = _misaligned_prediction(targets)
+        aegdn_loss(prediction, targets, truth, LossConfig(hourglass=False, angle_weight=weight)).total.backward()
+        gradients[weight] = [m.grad.clone() for m in prediction]
+    for index in (1, 2):  # cos 2θ, sin 2θ
+        torch.testing.assert_close(gradients[3.0][index], 3.0 * gradients[1.0][index])
+    for index in (0, 3):  # quality, width
+        torch.testing.assert_close(gradients[3.0][index], gradients[1.0][index])
 
 
 def test_loss_of_perfect_maps_has_zero_regression_terms() -> None:
@@ -336,6 +350,7 @@ def test_loss_decodes_width_with_the_configured_scale() -> None:
     [
         ("giou_weight", -1.0, "giou_weight"),
         ("giou_weight", math.nan, "giou_weight"),
+        ("angle_weight", -2.0, "angle_weight"),
         ("samples_per_image", 0, "samples_per_image"),
         ("width_scale_px", 0.0, "width_scale_px"),
         ("jaw_to_opening_ratio", -0.5, "jaw_to_opening_ratio"),

@@ -95,7 +95,7 @@ class TrainConfig:
 
     Model (SPEC §2): ``modality``, ``dense_layers`` (L), ``attention``, ``input_size`` (300 as in the
     paper; any multiple of 12 works, e.g. 228 or 144 for quick runs on a CPU, since the cost grows
-    with the square of the side). Loss (SPEC §3): ``hourglass``, ``giou_weight``,
+    with the square of the side). Loss (SPEC §3): ``hourglass``, ``giou_weight``, ``angle_weight``,
     ``pose_loss_on_grasps_only`` (see :class:`~aegdn_core.loss.LossConfig`). Optimiser: Adam at
     ``learning_rate``, StepLR multiplying it by ``lr_gamma`` every ``lr_step_epochs`` epochs.
     Data: ``split`` ("image"/"object", seeded by ``split_seed``, ``test_fraction`` of images or
@@ -114,6 +114,7 @@ class TrainConfig:
     input_size: int = 300
     hourglass: bool = True
     giou_weight: float = 1.0
+    angle_weight: float = 1.0
     pose_loss_on_grasps_only: bool = False
     epochs: int = 50
     batch_size: int = 32
@@ -195,6 +196,7 @@ class TrainConfig:
         return LossConfig(
             hourglass=self.hourglass,
             giou_weight=self.giou_weight,
+            angle_weight=self.angle_weight,
             pose_loss_on_grasps_only=self.pose_loss_on_grasps_only,
         )
 
