@@ -89,6 +89,8 @@ class LatencyConfig:
     soak_seconds: float = 20.0
     startup_timeout_s: float = 120.0
     seed: int = 0
+    detector_params: tuple[str, ...] = ()
+    """Extra ``NAME:=VALUE`` parameters for the detector (they may override the benchmark's own)."""
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS or self.precision not in PRECISIONS:
@@ -99,6 +101,9 @@ class LatencyConfig:
         for name in ("paced_period_s", "soak_rate_hz", "soak_seconds", "startup_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for item in self.detector_params:
+            if ":=" not in item or not item.partition(":=")[0]:
+                raise ValueError(f"a detector parameter is NAME:=VALUE, got {item!r}")
 
 
 @dataclass(frozen=True)
@@ -250,8 +255,8 @@ def _detector_command(config: LatencyConfig) -> list[str]:
         "quality_threshold": repr(ACCEPT_EVERY_PEAK),
     }
     command = ["ros2", "run", "aegdn_ros", "detector", "--ros-args"]
-    for name, value in params.items():
-        command += ["-p", f"{name}:={value}"]
+    for item in [f"{name}:={value}" for name, value in params.items()] + list(config.detector_params):
+        command += ["-p", item]
     return command
 
 
@@ -387,6 +392,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--paced-period", type=float, default=defaults.paced_period_s, help="seconds between frames")
     parser.add_argument("--soak-rate", type=float, default=defaults.soak_rate_hz, help="Hz")
     parser.add_argument("--soak-seconds", type=float, default=defaults.soak_seconds)
+    parser.add_argument(
+        "--detector-param", action="append", default=[], metavar="NAME:=VALUE", help="extra detector parameter"
+    )
     parser.add_argument("--log", type=Path, default=None, help="write the detector's output here")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     return parser
@@ -406,6 +414,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             paced_period_s=args.paced_period,
             soak_rate_hz=args.soak_rate,
             soak_seconds=args.soak_seconds,
+            detector_params=tuple(args.detector_param),
         )
         result = run_latency_benchmark(config, args.log)
     except (ValueError, RuntimeError, AegdnError) as err:

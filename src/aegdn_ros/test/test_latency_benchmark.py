@@ -104,6 +104,17 @@ def test_unusable_settings_exit_with_one_line(capsys: pytest.CaptureFixture[str]
     assert capsys.readouterr().err.strip() == "latency_benchmark: soak_rate_hz must be positive, got 0.0"
 
 
+def test_extra_detector_parameters_follow_the_benchmarks_own_so_they_win() -> None:
+    from aegdn_ros.latency_benchmark import _detector_command
+
+    command = _detector_command(LatencyConfig(detector_params=("qos_depth:=1", "quality_threshold:=0.5")))
+    params = [command[i + 1] for i, item in enumerate(command) if item == "-p"]
+    assert params[-2:] == ["qos_depth:=1", "quality_threshold:=0.5"]
+    assert params.index("quality_threshold:=-1.0") < params.index("quality_threshold:=0.5")
+    with pytest.raises(ValueError, match="NAME:=VALUE"):
+        LatencyConfig(detector_params=("qos_depth=1",))
+
+
 def test_missing_weights_exit_with_one_line_before_any_detector_starts(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
