@@ -627,14 +627,18 @@ def test_a_repeated_problem_is_logged_once_per_period_while_every_occurrence_is_
     assert harness.set_parameter("roi", [300, 200, 100, 100]) == (True, "")  # valid, but cannot fit a 320x240 frame
     try:
         mark = detector.log.mark()
-        for _ in range(5):
+
+        def three_counted(array: DiagnosticArray) -> bool:
+            return any(kv.key == "errors: frame" and int(kv.value) >= 3 for s in array.status for kv in s.values)
+
+        # Publish until three refusals are counted: a frame set lost on the way must not fail the test.
+        counted, deadline = None, time.monotonic() + WAIT_S
+        while counted is None and time.monotonic() < deadline:
+            since = harness.diagnostics.mark()
             harness.publish(good_frames())
-            time.sleep(0.15)
-        counted = harness.diagnostics.wait_for(
-            lambda a: any(kv.key == "errors: frame" and int(kv.value) >= 3 for s in a.status for kv in s.values),
-            since=harness.diagnostics.mark(),
-        )
-        assert counted is not None, "the diagnostics did not count the refused frames"
+            counted = harness.diagnostics.wait_for(three_counted, since=since, timeout_s=RETRY_PERIOD_S)
+        said = "\n".join(detector.log.lines(mark))
+        assert counted is not None, f"the diagnostics did not count the refused frames; the node said:\n{said}"
         pattern = re.compile(r"\[frame\] frame refused by the detector: region of interest \(300, 200, 100, 100\)")
         assert len([line for line in detector.log.lines(mark) if pattern.search(line)]) == 1
     finally:
