@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -334,16 +335,28 @@ def test_two_cpu_ranks_train_with_distributed_data_parallel_and_resume(tmp_path:
     script = tmp_path / "two_ranks.py"
     script.write_text(_TWO_RANK_SCRIPT)
     out = tmp_path / "run"
-    for epochs, mode in (("1", "new"), ("2", "resume")):
-        command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", str(script)]
-        completed = subprocess.run(
-            [*command, str(dataset_root), str(out), epochs, mode],
-            capture_output=True,
-            text=True,
-            timeout=240,
-            check=False,
-        )
-        assert completed.returncode == 0, completed.stderr[-2000:]
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", str(script)]
+
+    def both_stages() -> subprocess.CompletedProcess:
+        shutil.rmtree(out, ignore_errors=True)
+        for epochs, mode in (("1", "new"), ("2", "resume")):
+            completed = subprocess.run(
+                [*command, str(dataset_root), str(out), epochs, mode],
+                capture_output=True,
+                text=True,
+                timeout=240,
+                check=False,
+            )
+            if completed.returncode != 0:
+                break
+        return completed
+
+    completed = both_stages()
+    # Seen once in CI: gloo aborted a rank (SIGABRT) on the shared 2-core machine. One more run of both stages
+    # from scratch tells such a start-up failure apart from a bug, which fails both times.
+    if completed.returncode != 0 and "SIGABRT" in completed.stderr:
+        completed = both_stages()
+    assert completed.returncode == 0, completed.stderr[-2000:]
     # 4 images, 2 held out: each rank trains on one image per epoch, so one step per epoch
     assert completed.stdout.count("RESULT 2 2") == 2
     lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
