@@ -59,7 +59,7 @@ from aegdn_ros.detector_params import (
     parameter_values,
     validate_parameter_changes,
 )
-from aegdn_ros.diagnostics import Level, PipelineDiagnostics, ThrottledErrorLog
+from aegdn_ros.diagnostics import SKIPPED_FRAME_SETS_KEY, Level, PipelineDiagnostics, ThrottledErrorLog
 from aegdn_ros.errors import ConversionError
 from aegdn_ros.grasp_messages import best_grasp_pose, detection_to_grasp_array, grasp_markers
 from aegdn_ros.node_runner import run_node
@@ -441,7 +441,7 @@ class DetectorNode(Node):
 
     def _on_diagnostics_timer(self) -> None:
         counters = {
-            "frame sets skipped (newest wins)": self._slot.skipped,
+            SKIPPED_FRAME_SETS_KEY: self._slot.skipped,
             "images left unpaired": self._pairer.unmatched_dropped,
         }
         report = self._diagnostics.report(self.get_clock().now().to_msg(), time.monotonic(), counters)

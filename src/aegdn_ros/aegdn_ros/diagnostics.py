@@ -23,6 +23,10 @@ from std_msgs.msg import Header
 __all__ = [
     "DEFAULT_LATENCY_SAMPLES",
     "DEFAULT_RATE_WINDOW_S",
+    "END_TO_END_LATENCY_KEY",
+    "INFERENCE_LATENCY_KEY",
+    "PROCESSING_LATENCY_KEY",
+    "SKIPPED_FRAME_SETS_KEY",
     "LatencyStats",
     "Level",
     "LogDecision",
@@ -34,6 +38,11 @@ __all__ = [
 
 DEFAULT_RATE_WINDOW_S = 5.0
 DEFAULT_LATENCY_SAMPLES = 50
+# Keys of the diagnostic values that tools read back (the latency benchmark).
+INFERENCE_LATENCY_KEY = "inference latency"
+PROCESSING_LATENCY_KEY = "processing latency"
+END_TO_END_LATENCY_KEY = "end-to-end latency (stamp to publish)"
+SKIPPED_FRAME_SETS_KEY = "frame sets skipped (newest wins)"
 _MS_PER_S = 1000.0
 
 
@@ -232,9 +241,9 @@ class PipelineDiagnostics:
 
     def _detection_status(self, now_s: float) -> DiagnosticStatus:
         values = [
-            _value("inference latency", self._inference.summary_ms()),
-            _value("processing latency", self._processing.summary_ms()),
-            _value("end-to-end latency (stamp to publish)", self._end_to_end.summary_ms()),
+            _value(INFERENCE_LATENCY_KEY, self._inference.summary_ms()),
+            _value(PROCESSING_LATENCY_KEY, self._processing.summary_ms()),
+            _value(END_TO_END_LATENCY_KEY, self._end_to_end.summary_ms()),
             _value("frames processed", self._frames_processed),
             _value("frames rejected", self._frames_rejected),
             _value("grasps in last frame", self._last_grasps),

@@ -45,7 +45,7 @@ from aegdn_interfaces.srv import ExecuteGrasp, GetGraspOutcome, MoveHand, PickOb
 from aegdn_ros.conversions import matrix_to_pose, pose_to_matrix, time_to_ns
 from aegdn_ros.errors import ConversionError
 from aegdn_ros.node_runner import run_node
-from aegdn_ros.param_values import read_flag, read_integer, read_number, read_numbers, read_string
+from aegdn_ros.param_values import read_choice, read_flag, read_integer, read_number, read_numbers, read_string
 from aegdn_ros.pick_planning import GraspTarget, PickConfig, PickPlan, check_grasp, plan_pick, select_grasp
 
 __all__ = [
@@ -165,9 +165,7 @@ def executor_config_from_values(values: Mapping[str, Any]) -> ExecutorConfig:
     missing = sorted(_PARAMETER_NAMES - set(values))
     if missing:
         raise InputError(f"missing executor parameters: {missing}")
-    mode = read_string(values, "mode", allow_empty=False)
-    if mode not in MODES:
-        raise InputError(f"parameter 'mode' must be one of {list(MODES)}, got {mode!r}")
+    mode = read_choice(values, "mode", MODES)
     observation_pose = read_numbers(values, "observation_pose", _POSE_LENGTH)
     try:
         matrix_from_xyz_quat(observation_pose)

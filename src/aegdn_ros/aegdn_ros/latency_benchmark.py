@@ -51,14 +51,19 @@ from aegdn_core.pipeline import GraspDetector, default_weights_path
 from aegdn_core.preprocess import prepare_input
 from aegdn_ros.bag_io import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GRASP_POSE_TOPIC
 from aegdn_ros.conversions import array_to_image, ns_to_time, time_to_ns
+from aegdn_ros.detector import DIAGNOSTICS_TOPIC
 from aegdn_ros.detector_params import default_values
+from aegdn_ros.diagnostics import (
+    END_TO_END_LATENCY_KEY,
+    INFERENCE_LATENCY_KEY,
+    PROCESSING_LATENCY_KEY,
+    SKIPPED_FRAME_SETS_KEY,
+)
 from aegdn_ros.processes import stop_process
 
 __all__ = ["LatencyConfig", "LatencyResult", "format_report", "main", "run_latency_benchmark"]
 
-DIAGNOSTICS_TOPIC = "/diagnostics"
-SKIPPED_KEY = "frame sets skipped (newest wins)"
-NODE_TIMING_KEYS = ("inference latency", "processing latency", "end-to-end latency (stamp to publish)")
+NODE_TIMING_KEYS = (INFERENCE_LATENCY_KEY, PROCESSING_LATENCY_KEY, END_TO_END_LATENCY_KEY)
 """The detector's own timings, from its /diagnostics: they split the end-to-end figure into its parts."""
 ACCEPT_EVERY_PEAK = -1.0
 """The detector's quality threshold here: every frame set must produce a pose, whatever the weights say."""
@@ -230,7 +235,7 @@ class _Client:
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
             for value in status.values:
-                if value.key == SKIPPED_KEY:
+                if value.key == SKIPPED_FRAME_SETS_KEY:
                     self.skipped_by_node = int(value.value)
                 elif value.key in NODE_TIMING_KEYS:
                     self.node_timings[value.key] = value.value
