@@ -281,10 +281,18 @@ def _example_shape(model: nn.Module, example_shape: tuple[int, int, int] | None)
 
 def _compile(module: nn.Module, example: Tensor) -> Callable[[Tensor], tuple[Tensor, ...]]:
     """``torch.compile`` with Inductor and frozen weights, compiled now on ``example``."""
-    compiled = torch.compile(module, backend="inductor", options={"freezing": True})
+    compiled = torch.compile(module, backend="inductor")
+
+    def frozen(batch: Tensor) -> tuple[Tensor, ...]:
+        # Inductor reads ``freezing`` from its global config whenever it lowers a graph (compile
+        # ``options`` never reached the weight-prepacking pass), so every call, and with it any
+        # recompilation for a new input layout, runs under the patch.
+        with torch._inductor.config.patch(freezing=True):
+            return compiled(batch)  # type: ignore[no-any-return]
+
     with torch.inference_mode():
-        compiled(example.contiguous(memory_format=torch.channels_last))
-    return compiled  # type: ignore[return-value]
+        frozen(example.contiguous(memory_format=torch.channels_last))
+    return frozen
 
 
 def make_backend(

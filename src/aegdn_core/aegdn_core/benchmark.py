@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import platform
 import resource
 import statistics
@@ -69,6 +68,7 @@ from aegdn_core.peers import GGCNN, GGCNNConfig, GRConvNet, GRConvNetConfig, bui
 from aegdn_core.pipeline import default_weights_path
 from aegdn_core.postprocess import PostprocessConfig, best_grasp, detect_grasps
 from aegdn_core.preprocess import CropResize, center_crop, prepare_input
+from aegdn_core.threads import describe_openmp_wait
 
 __all__ = [
     "AGREEMENT_MIN_FRACTION",
@@ -698,8 +698,8 @@ def _environment(config: BenchmarkConfig, device: torch.device) -> dict[str, Any
         "device": str(device),
         "device_name": _device_name(device),
         "threads": config.threads,
-        # Under CPU contention OpenMP's default spinning waits cost more than anything measured here.
-        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
+        # How idle OpenMP threads wait moves small-operator times more than any backend does (threads.py).
+        "omp_wait": describe_openmp_wait(),
         "torch": torch.__version__,
         "python": platform.python_version(),
         "cpu_capability": features.capability,
@@ -757,7 +757,7 @@ def format_table(result: BenchmarkResult) -> str:
     env = result.environment
     lines = [
         f"device {env['device']} ({env['device_name']}), {env['threads']} threads "
-        f"(OMP_WAIT_POLICY {env['omp_wait_policy']}), torch {env['torch']}, "
+        f"(OpenMP wait: {env['omp_wait']}), torch {env['torch']}, "
         f"AMX {'yes' if env['amx_tile'] else 'no'}, AVX512-BF16 {'yes' if env['avx512_bf16'] else 'no'}",
         f"input {result.config.input_size}x{result.config.input_size}, batch 1, median of {result.config.repeats} "
         f"after {result.config.warmup} warm-up; agreement on {result.config.scenes} synthetic scenes "

@@ -13,9 +13,13 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 
+from aegdn_core.threads import WAIT_POLICIES, request_openmp_wait
+
 __all__ = ["build_parser", "main"]
 
 Handler = Callable[[argparse.Namespace], int]
+# The benchmark measures the machine as one the process has to itself (aegdn_core.threads).
+BENCHMARK_OMP_WAIT = "spin"
 
 
 def _add_model_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,6 +65,9 @@ def _model_info(args: argparse.Namespace) -> int:
 
 
 def _benchmark(args: argparse.Namespace) -> int:
+    refused = request_openmp_wait(args.omp_wait)
+    if refused:
+        logging.getLogger("aegdn_core.benchmark").warning("--omp-wait %s not applied: %s", args.omp_wait, refused)
     from aegdn_core.benchmark import BenchmarkConfig, format_table, parse_backend_list, run_benchmark
     from aegdn_core.errors import CheckpointError
 
@@ -109,6 +116,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--input-size", type=int, default=300, help="square network input, pixels")
     bench.add_argument("--dense-layers", type=int, default=18, help="AE-GDN bottleneck layers L (random weights)")
     bench.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    bench.add_argument(
+        "--omp-wait",
+        choices=WAIT_POLICIES,
+        default=BENCHMARK_OMP_WAIT,
+        help="how idle OpenMP threads wait: spin (a machine to itself, the default), passive (shared, as "
+        "scripts/env.sh sets for the nodes), or inherit the environment",
+    )
     bench.add_argument("--warmup", type=int, default=5, help="untimed rounds first")
     bench.add_argument("--repeats", type=int, default=30, help="timed rounds; medians and p95 over these")
     bench.add_argument("--scenes", type=int, default=100, help="synthetic scenes for the agreement check")
@@ -130,9 +144,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _request_benchmark_wait(argv: Sequence[str]) -> None:
+    """Apply ``benchmark --omp-wait`` now: building the full parser imports torch, which starts OpenMP."""
+    early = argparse.ArgumentParser(add_help=False)
+    early.add_argument("command", nargs="?")
+    early.add_argument("--omp-wait", default=BENCHMARK_OMP_WAIT)
+    known, _ = early.parse_known_args(argv)
+    if known.command == "benchmark" and known.omp_wait in WAIT_POLICIES:
+        request_openmp_wait(known.omp_wait)  # a refusal is reported by the command itself
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``aegdn`` console script."""
-    args = build_parser().parse_args(argv)
+    arguments = list(sys.argv[1:] if argv is None else argv)
+    _request_benchmark_wait(arguments)
+    args = build_parser().parse_args(arguments)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(message)s")
     handler: Handler = args.handler
     return handler(args)

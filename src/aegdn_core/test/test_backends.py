@@ -113,6 +113,20 @@ def test_compiled_backend_returns_the_eager_maps() -> None:
     assert max(float((a - e).abs().max()) for a, e in zip(maps, _reference(model, batch), strict=True)) < 1e-4
 
 
+@pytest.mark.skipif(bool(compile_support("cpu")), reason="torch.compile cannot run here")
+def test_compiled_backend_freezes_the_weights_into_prepacked_onednn_convolutions() -> None:
+    # Without freezing, every call re-lays the weights out: per-call options never reached the pass.
+    torch.manual_seed(0)
+    model = build_ggcnn(GGCNNConfig(input_size=24)).eval()
+    runner = make_backend(model, "compiled", "fp32")
+    with torch.profiler.profile() as profile:
+        runner(torch.randn(1, 1, 24, 24))
+    operators = {event.key for event in profile.key_averages()}
+    assert "mkldnn::_convolution_pointwise" in operators
+    assert "aten::mkldnn_convolution" not in operators
+    assert not torch._inductor.config.freezing  # patched for the compile only
+
+
 def test_making_a_backend_leaves_the_model_as_it_was() -> None:
     model, _ = _model()
     model.train()
