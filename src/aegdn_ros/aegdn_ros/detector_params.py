@@ -103,10 +103,11 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec("device", "cpu", "Torch device for inference.", read_only=True, constraints="cpu, cuda or cuda:N"),
     ParameterSpec(
         "backend",
-        "fused",
+        "compiled",
         "How the network runs: eager, folded (BatchNorm folded), fused (folded + merged heads + sub-pixel "
-        "transposed convolutions; exact, the default) or compiled (fused + torch.compile; falls back to fused "
-        "where no compiler works). See `aegdn benchmark`.",
+        "transposed convolutions; exact, no start-up cost) or compiled (fused + torch.compile with frozen "
+        "weights: exact, the fastest exact path and the default; compiles for ~10 s at start-up, falls back to "
+        "fused where no compiler works). See `aegdn benchmark`.",
         read_only=True,
         constraints="one of " + ", ".join(BACKENDS),
     ),

@@ -7,7 +7,7 @@
     weights: ""                 # checkpoint; empty = the shipped weights
     modality: ""                # depth | rgb | rgbd; empty = the checkpoint's
     device: "cpu"               # cpu | cuda | cuda:N
-    backend: "fused"            # eager, folded, fused (exact, default) or compiled (fastest; compiles at start-up)
+    backend: "compiled"         # eager, folded, fused (exact) or compiled (exact, fastest, default; ~10 s compile at start-up)
     precision: "fp32"           # fp32, or bf16 on CPUs with AMX / AVX512-BF16
     input_size: 0               # px, multiple of 12; 0 = the checkpoint's
     # Where to look and which grasps to keep
