@@ -3,7 +3,9 @@
 It starts the detector as users do (a child ``ros2 run aegdn_ros detector``, fixed camera, every peak
 accepted so that each frame set yields a ``/grasp_pose``), publishes 640x480 ``rgb8`` colour, ``32FC1``
 depth and camera info from this process (the core benchmark's synthetic tabletop scenes) and receives
-``/grasp_pose`` here. Latency is receive time minus publish time, both read in this process.
+``/grasp_pose`` here. Latency is the middleware's reception time of the pose minus the frame set's stamp
+(taken when it is published), both on this machine's clock; where the middleware gives no reception time,
+the time the callback runs minus the time of publishing.
 
 1. **Forward**: the model forward of the same weights, backend and precision, timed in this process
    before the detector starts (median of ``--forward-repeats``, the threads the detector uses).
@@ -173,6 +175,18 @@ def _forward_ms(config: LatencyConfig, rgb: np.ndarray, depth_m: np.ndarray) -> 
     return statistics.median(times) * 1e3, detector.model_config.input_size
 
 
+def pose_latency_s(stamp_ns: int, received_ns: int, sent_s: float, handled_s: float) -> float:
+    """Seconds from publishing a frame set to its pose's arrival.
+
+    The middleware's reception time ``received_ns`` (same clock as the stamp) when it gives one, so that
+    this process's own executor delays (it publishes 60 MB/s from Python at 30 Hz) stay out of the
+    detector's figures; otherwise the callback's ``handled_s`` minus ``sent_s`` (``perf_counter``).
+    """
+    if received_ns > 0:
+        return (received_ns - stamp_ns) / 1e9
+    return handled_s - sent_s
+
+
 class _Client:
     """This process's node: publishes frame sets, times the ``/grasp_pose`` that answers each."""
 
@@ -224,13 +238,14 @@ class _Client:
         self._color_pub.publish(color)
         return stamp_ns
 
-    def _on_pose(self, msg: PoseStamped) -> None:
-        received = time.perf_counter()
+    def _on_pose(self, msg: PoseStamped, info: dict[str, int]) -> None:
+        handled = time.perf_counter()
         stamp_ns = time_to_ns(msg.header.stamp)
         with self._lock:
             sent = self._sent_at.get(stamp_ns)
             if sent is not None:
-                self._latencies[stamp_ns] = received - sent
+                received_ns = int(info.get("received_timestamp", 0))
+                self._latencies[stamp_ns] = pose_latency_s(stamp_ns, received_ns, sent, handled)
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:

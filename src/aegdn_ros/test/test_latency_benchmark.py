@@ -26,6 +26,7 @@ from aegdn_ros.latency_benchmark import (
     _node_pid,
     format_report,
     main,
+    pose_latency_s,
     run_latency_benchmark,
 )
 
@@ -142,3 +143,10 @@ def test_the_memory_is_read_from_the_node_not_from_a_ros2_run_wrapper_around_it(
             os.kill(child, signal.SIGKILL)
         wrapper.kill()
         wrapper.wait()
+
+
+def test_latency_is_taken_from_the_middleware_reception_time_when_there_is_one() -> None:
+    stamp_ns = 1_700_000_000_000_000_000
+    # Received 40 ms after the stamp; the callback ran 300 ms after publishing (a busy executor).
+    assert pose_latency_s(stamp_ns, stamp_ns + 40_000_000, sent_s=10.0, handled_s=10.3) == pytest.approx(0.040)
+    assert pose_latency_s(stamp_ns, 0, sent_s=10.0, handled_s=10.3) == pytest.approx(0.300)
