@@ -224,6 +224,17 @@ def test_only_the_chosen_topics_are_played(listener: Listener, timing_bag: Path)
     assert len(listener.arrivals) == len(OFFSETS_S) // 2
 
 
+def _contains_in_order(items: list[int], wanted: list[int]) -> bool:
+    """Whether ``wanted`` is a subsequence of ``items`` (each found after the one before it)."""
+    remaining = iter(items)
+    return all(any(item == value for item in remaining) for value in wanted)
+
+
+def test_the_subsequence_check_needs_every_value_in_order() -> None:
+    assert _contains_in_order([9, 1, 2, 3, 1, 2, 3], [1, 2, 3, 1, 2, 3])
+    assert not _contains_in_order([1, 2, 3, 2, 3, 1], [1, 2, 3, 1, 2, 3])
+
+
 def test_loop_plays_again_until_ctrl_c_and_then_exits_cleanly(listener: Listener, timing_bag: Path) -> None:
     listener.reset()
     process = subprocess.Popen(
@@ -240,7 +251,9 @@ def test_loop_plays_again_until_ctrl_c_and_then_exits_cleanly(listener: Listener
             process.wait()
     assert process.returncode == 0, stderr
     stamps = [stamp for _, _, stamp in sorted(listener.arrivals)]
-    assert stamps[len(OFFSETS_S)] == T0_NS, "the second pass did not start from the first message"
+    # Two whole passes in order, the second from the first message: a stray late arrival (seen once in CI)
+    # must not hide a wrong start, nor count as one.
+    assert _contains_in_order(stamps, _bag_times_ns() * 2), f"two whole passes not found in the arrivals {stamps}"
 
 
 def test_ros2_bag_play_delegates_to_the_player(listener: Listener, timing_bag: Path) -> None:
