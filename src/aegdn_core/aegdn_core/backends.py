@@ -157,6 +157,16 @@ def available_backends(device: torch.device | str = "cpu") -> tuple[tuple[str, s
     return tuple(pairs)
 
 
+def _laid_out(batch: Tensor, device: torch.device, *, channels_last: bool) -> Tensor:
+    """``batch`` as float32 on ``device`` in the memory layout the prepared network expects.
+
+    The one place a batch is laid out, so that the example a compiled graph is built on has the same
+    strides and dispatch keys as every later batch (any difference is a guard failure: a recompilation).
+    """
+    memory_format = torch.channels_last if channels_last else torch.contiguous_format
+    return batch.to(device, torch.float32, memory_format=memory_format)
+
+
 class ModelBackend:
     """One prepared network: a callable module plus how its input and output are converted.
 
@@ -186,8 +196,7 @@ class ModelBackend:
 
     def __call__(self, batch: Tensor) -> Maps:
         """The four float32 maps ``[N, 1, S, S]`` of ``batch: Tensor[N, C, S, S]``."""
-        memory_format = torch.channels_last if self._channels_last else torch.contiguous_format
-        prepared = batch.to(self.device, torch.float32, memory_format=memory_format)
+        prepared = _laid_out(batch, self.device, channels_last=self._channels_last)
         autocast = (
             torch.autocast(self.device.type, dtype=torch.bfloat16) if self._autocast else contextlib.nullcontext()
         )
@@ -290,8 +299,11 @@ def _compile(module: nn.Module, example: Tensor) -> Callable[[Tensor], tuple[Ten
         with torch._inductor.config.patch(freezing=True):
             return compiled(batch)  # type: ignore[no-any-return]
 
+    # Laid out as ModelBackend lays out every batch, and outside inference mode as it does: an inference
+    # tensor has another dispatch key set, and the first real batch would compile the whole graph again.
+    laid_out = _laid_out(example, example.device, channels_last=True)
     with torch.inference_mode():
-        frozen(example.contiguous(memory_format=torch.channels_last))
+        frozen(laid_out)
     return frozen
 
 

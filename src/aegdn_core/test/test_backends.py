@@ -127,6 +127,19 @@ def test_compiled_backend_freezes_the_weights_into_prepacked_onednn_convolutions
     assert not torch._inductor.config.freezing  # patched for the compile only
 
 
+@pytest.mark.skipif(bool(compile_support("cpu")), reason="torch.compile cannot run here")
+def test_compiled_backend_does_not_compile_again_for_its_first_real_batch() -> None:
+    # A compile example of another dispatch key set once cost a second whole compilation at start-up.
+    from torch._dynamo.utils import counters
+
+    torch.manual_seed(0)
+    model = build_ggcnn(GGCNNConfig(input_size=24)).eval()
+    runner = make_backend(model, "compiled", "fp32")
+    compiled_frames = counters["stats"]["unique_graphs"]
+    runner(torch.randn(1, 1, 24, 24))
+    assert counters["stats"]["unique_graphs"] == compiled_frames
+
+
 def test_making_a_backend_leaves_the_model_as_it_was() -> None:
     model, _ = _model()
     model.train()

@@ -53,6 +53,9 @@ PUBLISHER_DEPTH = 10
 READ_AHEAD_MESSAGES = 16
 """Decoded-ahead messages held by the reader thread (a few frame sets of camera topics)."""
 SUBSCRIBER_POLL_S = 0.05
+MATCH_SETTLE_S = 0.5
+"""Played topics' publishers count a subscription as matched a moment before its reader has matched them
+back; a reliable reader drops what arrives in between (CI lost first frames so). Waited after matching."""
 _S_PER_NS = 1e-9
 _STOP_POLL_S = 0.1
 _EXIT_BAG_ERROR = 2
@@ -100,7 +103,8 @@ def parse_args(argv: Sequence[str] | None = None) -> ReplayOptions:
     parser.add_argument("-d", "--delay", type=_non_negative, default=0.0, help="seconds to wait before playing")
     parser.add_argument(
         "--wait-for-subscribers", type=_non_negative, default=0.0, metavar="S",
-        help="wait up to S seconds until every played topic has a subscriber",
+        help="wait up to S seconds until every played topic has a subscriber (then at least 0.5 s more, so that "
+        "the subscribers have matched this player too)",
     )  # fmt: skip
     parser.add_argument("--info", action="store_true", help="print the bag's summary (ros2 bag info) and exit")
     args = parser.parse_args(argv)
@@ -292,11 +296,13 @@ def _run(options: ReplayOptions, reader: BagReader, topics: Mapping[str, TopicSu
     logger = get_logger(NODE_NAME)
     player = Player(reader, topics, options.clock_hz)
     try:
+        settle_s = 0.0
         if options.wait_for_subscribers_s > 0:
             lonely = player.wait_for_subscribers(options.wait_for_subscribers_s)
             if lonely:
                 logger.warning(f"no subscriber after {options.wait_for_subscribers_s:g} s on {', '.join(lonely)}")
-        time.sleep(options.delay_s)
+            settle_s = MATCH_SETTLE_S
+        time.sleep(max(options.delay_s, settle_s))
         logger.info(
             f"playing {reader.path} ({', '.join(topics)}) at rate {options.rate:g}"
             + (" in a loop" if options.loop else "")
