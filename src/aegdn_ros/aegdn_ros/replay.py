@@ -30,6 +30,7 @@ from types import FrameType
 from typing import Any
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.logging import get_logger
 from rclpy.node import Node
@@ -54,6 +55,8 @@ READ_AHEAD_MESSAGES = 16
 """Decoded-ahead messages held by the reader thread (a few frame sets of camera topics)."""
 SUBSCRIBER_POLL_S = 0.05
 MATCH_SETTLE_S = 0.5
+DELIVERY_TIMEOUT_S = 5.0
+"""How long the player waits at the end for reliable subscribers to acknowledge what it played."""
 """Played topics' publishers count a subscription as matched a moment before its reader has matched them
 back; a reliable reader drops what arrives in between (CI lost first frames so). Waited after matching."""
 _S_PER_NS = 1e-9
@@ -241,6 +244,19 @@ class Player(Node):
         self._clock_period_s = 1.0 / clock_hz if clock_hz else None
         self.published = 0
 
+    def wait_for_delivery(self, timeout_s: float) -> list[str]:
+        """Wait until reliable subscribers have acknowledged everything played; the topics still unacknowledged.
+
+        Without it the last messages die with this process's writers before they are delivered (CI lost a
+        bag's last message so under load). Best-effort publishers return at once.
+        """
+        deadline = time.monotonic() + timeout_s
+        return [
+            topic
+            for topic, publisher in self._topic_pubs.items()
+            if not publisher.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
+        ]
+
     def wait_for_subscribers(self, timeout_s: float) -> list[str]:
         """Wait until every played topic has a matched subscription; the topics still without one."""
         deadline = time.monotonic() + timeout_s
@@ -312,6 +328,9 @@ def _run(options: ReplayOptions, reader: BagReader, topics: Mapping[str, TopicSu
             player.play(options.rate)
             if not options.loop:
                 break
+        unacknowledged = player.wait_for_delivery(DELIVERY_TIMEOUT_S)
+        if unacknowledged:
+            logger.warning(f"not acknowledged within {DELIVERY_TIMEOUT_S:g} s on {', '.join(unacknowledged)}")
         logger.info(f"done: {player.published} messages published")
     finally:
         player.destroy_node()

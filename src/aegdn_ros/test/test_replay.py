@@ -203,7 +203,7 @@ def test_clock_is_published_in_bag_time_while_playing(listener: Listener, timing
     listener.reset()
     result = _play(str(timing_bag), "--clock", str(CLOCK_HZ), "--wait-for-subscribers", str(WAIT_S))
     assert result.returncode == 0, result.stderr
-    assert listener.wait_for_count(len(OFFSETS_S))
+    assert listener.wait_for_count(len(OFFSETS_S)), f"arrived: {sorted(listener.arrivals)}"
     time.sleep(0.2)
     clock = np.array(listener.clock_ns)
     end_ns = _bag_times_ns()[-1]
@@ -260,7 +260,7 @@ def test_ros2_bag_play_delegates_to_the_player(listener: Listener, timing_bag: P
     listener.reset()
     result = _play(str(timing_bag), "-r", "4", "--wait-for-subscribers", str(WAIT_S), command=("ros2", "bag", "play"))
     assert result.returncode == 0, result.stderr
-    assert listener.wait_for_count(len(OFFSETS_S))
+    assert listener.wait_for_count(len(OFFSETS_S)), f"arrived: {sorted(listener.arrivals)}"
 
 
 def test_ros2_bag_info_prints_the_bags_summary(timing_bag: Path) -> None:
