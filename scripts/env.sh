@@ -13,7 +13,7 @@ export ROS_LOG_DIR="${ROS_LOG_DIR:-${TMPDIR:-/tmp}/aegdn-ros-log}"
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-42}"
 export PYTHONUNBUFFERED=1
 # OpenMP threads sleep instead of spinning while they wait: on a shared 2-core machine spinning made
-# inference 3-20x slower whenever another process was busy (measured by `aegdn benchmark`). On a machine
+# inference 2-20x slower whenever another process was busy (measured by `aegdn benchmark`). On a machine
 # the process has to itself, GOMP_SPINCOUNT=10000 (libgomp prefers it to this) makes small operators
 # about 3x faster (aegdn_core/threads.py).
 export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"

@@ -4,11 +4,11 @@ The choice decides small-operator speed on two cores and has to be made before t
 OpenMP (libgomp reads its environment once, when torch is imported):
 
 - ``passive``: a waiting thread sleeps at once. Each of the ~200 operators of a forward then pays
-  a wake-up; measured on the 2-core machine, compiled bf16 AE-GDN at 300 px took about 28 ms.
+  a wake-up; measured on the 2-core machine, compiled bf16 AE-GDN at 300 px took about 22 ms.
   Safe when other processes are busy, so it is what ``scripts/env.sh`` sets for every process.
 - ``spin``: a waiting thread polls for ``SPIN_COUNT`` iterations (well under a millisecond)
-  before it sleeps; the same forward took about 12 ms. Under contention from another busy process
-  the same spinning made fp32 inference 3-5x slower, so it is for a machine the process has to
+  before it sleeps; the same forward took about 10.5 ms. Under contention from another busy process
+  the same spinning made fp32 inference 2-4x slower, so it is for a machine the process has to
   itself (the benchmark's default, and opt-in for the detector).
 
 ``GOMP_SPINCOUNT`` takes precedence over ``OMP_WAIT_POLICY`` in libgomp (the OpenMP runtime the

@@ -55,10 +55,10 @@ READ_AHEAD_MESSAGES = 16
 """Decoded-ahead messages held by the reader thread (a few frame sets of camera topics)."""
 SUBSCRIBER_POLL_S = 0.05
 MATCH_SETTLE_S = 0.5
-DELIVERY_TIMEOUT_S = 5.0
-"""How long the player waits at the end for reliable subscribers to acknowledge what it played."""
 """Played topics' publishers count a subscription as matched a moment before its reader has matched them
 back; a reliable reader drops what arrives in between (CI lost first frames so). Waited after matching."""
+DELIVERY_TIMEOUT_S = 5.0
+"""How long the player waits at the end for reliable subscribers to acknowledge what it played."""
 _S_PER_NS = 1e-9
 _STOP_POLL_S = 0.1
 _EXIT_BAG_ERROR = 2
@@ -106,8 +106,8 @@ def parse_args(argv: Sequence[str] | None = None) -> ReplayOptions:
     parser.add_argument("-d", "--delay", type=_non_negative, default=0.0, help="seconds to wait before playing")
     parser.add_argument(
         "--wait-for-subscribers", type=_non_negative, default=0.0, metavar="S",
-        help="wait up to S seconds until every played topic has a subscriber (then at least 0.5 s more, so that "
-        "the subscribers have matched this player too)",
+        help=f"wait up to S seconds until every played topic has a subscriber (then at least {MATCH_SETTLE_S:g} s "
+        "more, so that the subscribers have matched this player too)",
     )  # fmt: skip
     parser.add_argument("--info", action="store_true", help="print the bag's summary (ros2 bag info) and exit")
     args = parser.parse_args(argv)
