@@ -14,12 +14,14 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytest
 import rclpy
 import torch
 import yaml
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -158,6 +160,8 @@ class GraspListener:
         self.by_stamp: dict[int, GraspArray] = {}
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.node.create_subscription(GraspArray, "/grasps", self._on_grasps, qos)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos)
+        self._diagnostics: dict[str, str] = {}
         self._executor = SingleThreadedExecutor(context=context)
         self._executor.add_node(self.node)
         self._thread = threading.Thread(target=self._executor.spin, daemon=True)
@@ -166,6 +170,15 @@ class GraspListener:
     def _on_grasps(self, msg: GraspArray) -> None:
         with self._lock:
             self.by_stamp[time_to_ns(msg.header.stamp)] = msg
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        with self._lock:
+            self._diagnostics.update({kv.key: kv.value for status in msg.status for kv in status.values})
+
+    def diagnostics(self) -> dict[str, str]:
+        """The detector's latest diagnostic values (counters, latencies)."""
+        with self._lock:
+            return dict(self._diagnostics)
 
     def take(self) -> dict[int, GraspArray]:
         with self._lock:
@@ -210,13 +223,20 @@ def detector_and_listener(
         stop_process(process)
 
 
+class Replayed(NamedTuple):
+    """What came back on /grasps from one bag, and the detector's diagnostic values after it (for failures)."""
+
+    grasps: dict[int, GraspArray]
+    diagnostics: dict[str, str]
+
+
 @pytest.fixture(scope="module")
-def node_grasps(detector_and_listener: tuple[subprocess.Popen, GraspListener]) -> dict[str, dict[int, GraspArray]]:
+def node_grasps(detector_and_listener: tuple[subprocess.Popen, GraspListener]) -> dict[str, Replayed]:
     """Each sample bag played into the detector, with what came back on /grasps."""
     process, listener = detector_and_listener
     # A first pass warms the detector up: its first inference is slow, and it would skip the frames behind it.
     names = [SAMPLE_NAMES[0], *SAMPLE_NAMES]
-    received: dict[str, dict[int, GraspArray]] = {}
+    received: dict[str, Replayed] = {}
     for name in names:
         listener.take()
         command = ["ros2", "bag", "play", str(BAGS / name), "--rate", str(REPLAY_RATE), "--clock",
@@ -224,7 +244,7 @@ def node_grasps(detector_and_listener: tuple[subprocess.Popen, GraspListener]) -
         result = subprocess.run(command, capture_output=True, text=True, timeout=REPLAY_TIMEOUT_S, check=False)
         assert result.returncode == 0, result.stderr
         time.sleep(SETTLE_S)  # the last frame set is still in the detector's hands
-        received[name] = listener.take()
+        received[name] = Replayed(listener.take(), listener.diagnostics())
         assert process.poll() is None, "the detector died during the replay"
     return received
 
@@ -232,12 +252,14 @@ def node_grasps(detector_and_listener: tuple[subprocess.Popen, GraspListener]) -
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SAMPLE_NAMES)
 def test_replayed_into_the_detector_every_frame_with_an_object_gets_grasps(
-    node_grasps: dict[str, dict[int, GraspArray]], name: str
+    node_grasps: dict[str, Replayed], name: str
 ) -> None:
     object_frames = _object_frames(name)
-    received = node_grasps[name]
+    received, diagnostics = node_grasps[name]
     answered = object_frames & set(received)
-    assert len(answered) >= PROCESSED_FRACTION * len(object_frames), f"{len(answered)} of {len(object_frames)}"
+    assert len(answered) >= PROCESSED_FRACTION * len(object_frames), (
+        f"{len(answered)} of {len(object_frames)}; detector: {diagnostics}"
+    )
     assert all(received[stamp].grasps for stamp in answered), "a frame with an object in view got no grasp"
 
 
@@ -254,15 +276,15 @@ def _as_numbers(grasps: list[dict[str, object]]) -> np.ndarray:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SAMPLE_NAMES)
 def test_offline_detection_finds_the_grasps_the_node_published(
-    node_grasps: dict[str, dict[int, GraspArray]], weights: Path, name: str
+    node_grasps: dict[str, Replayed], weights: Path, name: str
 ) -> None:
     config = offline_config(None, _detector_params(weights))
     detector = load_detector(config)
     with BagReader(BAGS / name) as reader:
         offline = {r.stamp_ns: r for r in detect_bag(reader, config, detector)}
-    received = node_grasps[name]
+    received, diagnostics = node_grasps[name]
     common = sorted(set(offline) & set(received))
-    assert len(common) >= PROCESSED_FRACTION * len(offline)
+    assert len(common) >= PROCESSED_FRACTION * len(offline), f"detector: {diagnostics}"
     for stamp in common:
         assert offline[stamp].error == ""
         node_records = grasp_array_record(received[stamp])

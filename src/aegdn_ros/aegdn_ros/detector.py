@@ -1,13 +1,17 @@
 """The grasp detector node: aligned colour and depth in, ranked 6-DoF grasps in the base frame out.
 
-Colour and depth are paired by stamp; the newest pair waits in a one-item slot and a guard condition
-wakes the inference callback (its own mutually exclusive callback group), which takes from the slot,
-so frames the network cannot keep up with are skipped and counted, never queued. Each pair is
+Colour and depth are paired by stamp; the newest pair waits in a one-item slot for the inference
+thread, so frames the network cannot keep up with are skipped and counted, never queued. Each pair is
 converted (``np.frombuffer``, no per-pixel copies), checked, given the camera pose at its stamp
 (eye-in-hand: hand pose history x calibration; otherwise a fixed transform) and handed to
 :class:`aegdn_core.pipeline.GraspDetector`. Every bad input is reported by kind: a rate-limited log
 line and a diagnostic status; the next good frame is served as usual. The ``~/detect`` service
-(reentrant group) answers with the grasps of the next usable frame set.
+answers with the grasps of the next usable frame set (a coroutine: waiting holds no thread).
+
+The node runs in a single-threaded executor, with inference in a thread of its own: rclpy 7.1's
+``MultiThreadedExecutor`` hands a ready callback to its pool again and again until a pool thread
+starts it, and that loop holds the GIL: measured during 10 ms forwards of a tiny network, its main
+thread took 200-1300 ms of CPU per forward, the forward took as long, and frames 400 ms apart were skipped.
 Topics, parameters and frame conventions: ``src/aegdn_ros/README.md``.
 """
 
@@ -26,10 +30,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from numpy.typing import NDArray
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
@@ -90,9 +96,8 @@ DETECT_SERVICE = "~/detect"
 
 OUTPUT_QUEUE_DEPTH = 10
 MAX_WAITING_REQUESTS = 3
-"""~/detect calls that may wait at once; each holds an executor thread while it waits."""
-EXECUTOR_THREADS = MAX_WAITING_REQUESTS + 3
-"""Enough that waiting service calls never starve the sensor callbacks and the inference callback."""
+"""~/detect calls that may wait at once; more are refused as busy."""
+SINGLE_THREADED = 1
 SHUTDOWN_WAIT_S = 5.0
 """At shutdown, how long to wait for a frame in progress to finish."""
 _S_PER_NS = 1e-9
@@ -148,11 +153,11 @@ class _Result(NamedTuple):
 
 @dataclass
 class _Waiter:
-    """One ~/detect call waiting for a frame set newer than ``after_seq``."""
+    """One ~/detect call waiting for a frame set newer than ``after_seq``; ``answer`` ends with its
+    grasps, or with None when it times out or the node closes."""
 
     after_seq: int
-    event: threading.Event = field(default_factory=threading.Event)
-    grasps: GraspArray | None = None
+    answer: Future = field(default_factory=Future)
     last_problem: str = ""
 
 
@@ -235,12 +240,14 @@ class DetectorNode(Node):
         self._waiters: list[_Waiter] = []
         self._waiters_lock = threading.Lock()
         self._closing = False
-        self._inference_lock = threading.Lock()
+        self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)  # service timeouts run on sim time too
         self._diagnostics = PipelineDiagnostics(self.get_fully_qualified_name(), hardware_id=self.get_name())
         self._error_log = ThrottledErrorLog(config.error_log_period_s)
         self._create_interfaces(config)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
+        self._inference_thread = threading.Thread(target=self._inference_loop, name="inference", daemon=True)
+        self._inference_thread.start()
         self.get_logger().info(self._start_up_line())
 
     @property
@@ -265,10 +272,6 @@ class DetectorNode(Node):
         self._markers_pub = self.create_publisher(MarkerArray, MARKERS_TOPIC, OUTPUT_QUEUE_DEPTH)
         self._debug_pub = self.create_publisher(Image, DEBUG_IMAGE_TOPIC, OUTPUT_QUEUE_DEPTH)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, OUTPUT_QUEUE_DEPTH)
-        # Triggered for each new frame set: inference runs on events, in its own group, with no polling.
-        self._frame_ready = self.create_guard_condition(
-            self._on_frame_ready, callback_group=MutuallyExclusiveCallbackGroup()
-        )
         self.create_timer(config.diagnostic_period_s, self._on_diagnostics_timer)
         self.create_service(Detect, DETECT_SERVICE, self._on_detect, callback_group=ReentrantCallbackGroup())
 
@@ -289,7 +292,7 @@ class DetectorNode(Node):
             f"{self._markers_pub.topic_name}; service {self.resolve_service_name(DETECT_SERVICE)}"
         )
 
-    # --- sensor callbacks (default mutually exclusive group) --------------------------------------
+    # --- sensor callbacks (executor thread) -------------------------------------------------------
 
     def _on_color(self, msg: Image) -> None:
         self._diagnostics.input_received("colour", time.monotonic())
@@ -306,7 +309,6 @@ class DetectorNode(Node):
         self._diagnostics.input_received("frame sets", now_s)
         self._last_seq += 1
         self._slot.put(_FrameSet(pair.first, pair.second, self._last_seq, now_s))
-        self._frame_ready.trigger()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._camera_info = msg  # checked when a frame uses it, so a bad one is reported per frame
@@ -324,13 +326,11 @@ class DetectorNode(Node):
             return
         self._hand_poses.add(time_to_ns(msg.header.stamp) * _S_PER_NS, T_base_hand)
 
-    # --- inference (own mutually exclusive group) -------------------------------------------------
+    # --- inference (own thread) --------------------------------------------------------------------
 
-    def _on_frame_ready(self) -> None:
-        with self._inference_lock:
-            frame = None if self._closing else self._slot.take()
-            if frame is not None:
-                self._process(frame)
+    def _inference_loop(self) -> None:
+        while (frame := self._slot.next()) is not None:
+            self._process(frame)
 
     def _process(self, frame: _FrameSet) -> None:
         settings = self._settings
@@ -447,9 +447,9 @@ class DetectorNode(Node):
         report = self._diagnostics.report(self.get_clock().now().to_msg(), time.monotonic(), counters)
         self._diagnostics_pub.publish(report)
 
-    # --- ~/detect (reentrant group) ---------------------------------------------------------------
+    # --- ~/detect (a coroutine: waiting holds no thread) -----------------------------------------
 
-    def _on_detect(self, request: Detect.Request, response: Detect.Response) -> Detect.Response:
+    async def _on_detect(self, request: Detect.Request, response: Detect.Response) -> Detect.Response:
         timeout_s = float(request.timeout_s)
         if not (math.isfinite(timeout_s) and timeout_s > 0.0):
             response.success, response.message = False, f"timeout_s must be positive, got {timeout_s}"
@@ -458,12 +458,16 @@ class DetectorNode(Node):
         if waiter is None:
             response.success, response.message = False, f"busy: {MAX_WAITING_REQUESTS} requests are already waiting"
             return response
-        waiter.event.wait(timeout_s)
-        with self._waiters_lock:
-            self._waiters.remove(waiter)
-        if waiter.grasps is not None:
-            response.success, response.grasps = True, waiter.grasps
-            response.message = f"{len(waiter.grasps.grasps)} grasps"
+        timer = self.create_timer(timeout_s, lambda: self._finish(waiter, None), clock=self._steady_clock)
+        try:
+            grasps = await waiter.answer
+        finally:
+            self.destroy_timer(timer)
+            with self._waiters_lock:
+                self._waiters.remove(waiter)
+        if grasps is not None:
+            response.success, response.grasps = True, grasps
+            response.message = f"{len(grasps.grasps)} grasps"
         else:
             reason = "node shutting down" if self._closing else f"no usable frame set within {timeout_s:.2f} s"
             response.success = False
@@ -480,19 +484,34 @@ class DetectorNode(Node):
 
     def _answer_waiters(self, seq: int, grasps: GraspArray) -> None:
         with self._waiters_lock:
-            for waiter in self._waiters:
-                if seq > waiter.after_seq and not waiter.event.is_set():
-                    waiter.grasps = grasps
-                    waiter.event.set()
+            answered = [waiter for waiter in self._waiters if seq > waiter.after_seq]
+        for waiter in answered:
+            self._finish(waiter, grasps)
+
+    def _finish(self, waiter: _Waiter, grasps: GraspArray | None) -> None:
+        """End a ~/detect wait (first caller wins) from any thread; its coroutine resumes in the executor."""
+        with self._waiters_lock:
+            if waiter.answer.done():
+                return
+            waiter.answer.set_result(grasps)
+        executor = self.executor
+        if executor is not None:
+            executor.wake()
 
     def prepare_shutdown(self, timeout_s: float = SHUTDOWN_WAIT_S) -> None:
         """Stop taking frames, release waiting ~/detect calls ("node shutting down"), finish the frame in hand."""
         with self._waiters_lock:
             self._closing = True
-            for waiter in self._waiters:
-                waiter.event.set()
-        if self._inference_lock.acquire(timeout=timeout_s):
-            self._inference_lock.release()
+            waiting = list(self._waiters)
+        for waiter in waiting:
+            self._finish(waiter, None)
+        self._slot.close()
+        if self._inference_thread is not threading.current_thread():
+            self._inference_thread.join(timeout_s)
+
+    def destroy_node(self) -> None:
+        self.prepare_shutdown()
+        super().destroy_node()
 
     # --- parameters -------------------------------------------------------------------------------
 
@@ -516,6 +535,4 @@ class DetectorNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the detector until Ctrl-C; exit status 1 with one FATAL line when its parameters are unusable."""
-    return run_node(
-        NODE_NAME, DetectorNode, (ParameterError,), EXECUTOR_THREADS, DetectorNode.prepare_shutdown, args
-    )
+    return run_node(NODE_NAME, DetectorNode, (ParameterError,), SINGLE_THREADED, DetectorNode.prepare_shutdown, args)

@@ -1,4 +1,4 @@
-"""One ``main()`` body for every node of the suite: init, spin in a multi-threaded executor, shut down cleanly.
+"""One ``main()`` body for every node of the suite: init, spin, shut down cleanly.
 
 A node whose parameters are unusable exits with status 1 after one FATAL line (no traceback); Ctrl-C and an
 external shutdown end the spin normally.
@@ -12,7 +12,7 @@ from collections.abc import Callable
 from typing import TypeVar
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
 
@@ -33,9 +33,14 @@ def run_node(
     before_shutdown: Callable[[N], None] | None = None,
     args: list[str] | None = None,
 ) -> int:
-    """Run the node ``make_node()`` builds until Ctrl-C; returns the process exit status."""
+    """Run the node ``make_node()`` builds until Ctrl-C; returns the process exit status.
+
+    ``num_threads`` 1 spins a single-threaded executor, more a multi-threaded one with that many threads.
+    """
     rclpy.init(args=args)
-    executor = MultiThreadedExecutor(num_threads=num_threads)
+    executor: Executor = (
+        SingleThreadedExecutor() if num_threads == 1 else MultiThreadedExecutor(num_threads=num_threads)
+    )
     node: N | None = None
     status = 0
     try:

@@ -276,10 +276,13 @@ class Player(Node):
 
     def _play(self, messages: _ReadAhead, rate: float) -> int:
         first_ns = self._reader.start_ns
-        started = time.monotonic()
-        next_clock = started
+        started = next_clock = 0.0
         count = 0
         for message in messages:
+            if count == 0:
+                # Time zero is when the first message is in hand, not when reading began: decompressing its
+                # chunk can outlast the gap to the next message, and the two would go out together.
+                started = next_clock = time.monotonic()
             due = started + playback_time_s(message.timestamp_ns, first_ns, rate)
             next_clock = self._wait_until(due, next_clock, started, first_ns, rate)
             if not rclpy.ok(context=self.context):

@@ -89,12 +89,14 @@ class ApproximatePairer(Generic[A, B]):
 class LatestSlot(Generic[T]):
     """Holds at most one item: a new one replaces an untaken one, which is counted as skipped.
 
-    It lets a fast producer (the sensor callbacks) hand work to a slow consumer (inference) without a
-    queue: the consumer always works on the newest item.
+    It lets a fast producer (the sensor callbacks) hand work to a slow consumer (the inference thread)
+    without a queue: the consumer always works on the newest item. :meth:`close` releases a consumer
+    waiting in :meth:`next`, for good.
     """
 
     def __init__(self) -> None:
         self._item: T | None = None
+        self._closed = False
         self._lock = threading.Lock()
         self._ready = threading.Condition(self._lock)
         self.skipped = 0
@@ -110,7 +112,22 @@ class LatestSlot(Generic[T]):
     def take(self, timeout_s: float | None = None) -> T | None:
         """The newest item, waiting up to ``timeout_s`` (``None``: do not wait)."""
         with self._lock:
-            if self._item is None and timeout_s:
+            if self._item is None and timeout_s and not self._closed:
                 self._ready.wait(timeout_s)
             item, self._item = self._item, None
             return item
+
+    def next(self) -> T | None:
+        """The newest item, waiting as long as it takes; ``None`` once the slot is closed."""
+        with self._lock:
+            self._ready.wait_for(lambda: self._item is not None or self._closed)
+            if self._closed:
+                return None
+            item, self._item = self._item, None
+            return item
+
+    def close(self) -> None:
+        """Release the waiting consumer; later :meth:`next` calls return ``None`` at once."""
+        with self._lock:
+            self._closed = True
+            self._ready.notify_all()

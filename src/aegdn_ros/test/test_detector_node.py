@@ -688,6 +688,27 @@ def test_the_detect_service_answers_with_the_grasps_of_the_next_frame_set(detect
     assert len(response.grasps.grasps) >= 1
 
 
+def test_waiting_detect_calls_do_not_stop_frames_and_a_fourth_is_refused_as_busy(detector: Detector) -> None:
+    """Three calls wait at once (the node's one executor thread must keep serving the frames they wait for)."""
+    from aegdn_ros.detector import MAX_WAITING_REQUESTS
+
+    harness = detector.harness
+    waiting = [harness.detect.call_async(Detect.Request(timeout_s=5.0)) for _ in range(MAX_WAITING_REQUESTS)]
+    time.sleep(0.3)  # let the requests arrive before the one that must be refused
+    refused = _wait_future(harness.detect.call_async(Detect.Request(timeout_s=5.0)))
+    assert not refused.success
+    assert refused.message.startswith(f"busy: {MAX_WAITING_REQUESTS} requests")
+    published: set[tuple[int, int]] = set()
+    deadline = time.monotonic() + WAIT_S
+    while not all(f.done() for f in waiting) and time.monotonic() < deadline:
+        published.add(_stamp_key(harness.publish(good_frames())))
+        time.sleep(RETRY_PERIOD_S)
+    for future in waiting:
+        response = _wait_future(future)
+        assert response.success, response.message
+        assert _stamp_key(response.grasps.header.stamp) in published
+
+
 def test_the_detect_service_gives_up_after_its_timeout_without_frames(detector: Detector) -> None:
     started = time.monotonic()
     response = _wait_future(detector.harness.detect.call_async(Detect.Request(timeout_s=0.3)))

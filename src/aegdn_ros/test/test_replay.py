@@ -29,9 +29,16 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from aegdn_ros.bag_io import COLOR_TOPIC, HAND_POSE_TOPIC, BagWriter, TopicSummary
+from aegdn_ros.bag_io import COLOR_TOPIC, HAND_POSE_TOPIC, BagMessage, BagReader, BagWriter, TopicSummary
 from aegdn_ros.conversions import array_to_image, ns_to_time, time_to_ns
-from aegdn_ros.replay import DEFAULT_CLOCK_HZ, parse_args, playback_time_s, publisher_qos
+from aegdn_ros.replay import (
+    DEFAULT_CLOCK_HZ,
+    MATCH_SETTLE_S,
+    Player,
+    parse_args,
+    playback_time_s,
+    publisher_qos,
+)
 
 T0_NS = 5_000_000_000
 # Irregular on purpose: a player that sends at a fixed rate, or as fast as it can, fails.
@@ -41,6 +48,8 @@ WORST_TIMING_ERROR_S = 0.05
 RUN_TIMEOUT_S = 30.0
 WAIT_S = 10.0
 CLOCK_HZ = 100.0
+SLOW_FIRST_READ_S = 0.3
+"""Longer than the bag's first gap (0.1 s), as decompressing a large first chunk can be."""
 UNKNOWN_HASH = "RIHS01_" + "0" * 64
 
 
@@ -197,6 +206,37 @@ def test_messages_arrive_with_the_bags_gaps_scaled_by_the_rate(
     assert np.median(errors) < TYPICAL_TIMING_ERROR_S, errors
     assert errors.max() < WORST_TIMING_ERROR_S, errors
     assert f"done: {len(OFFSETS_S)} messages published" in result.stderr
+
+
+class _SlowFirstRead(BagReader):
+    """A reader that takes SLOW_FIRST_READ_S to produce its first message."""
+
+    def messages(self, topics: list[str] | None = None) -> Iterator[BagMessage]:
+        time.sleep(SLOW_FIRST_READ_S)
+        yield from super().messages(topics)
+
+
+def test_a_slow_first_read_delays_the_whole_playback_instead_of_bunching_its_start(
+    listener: Listener, timing_bag: Path
+) -> None:
+    listener.reset()
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        with _SlowFirstRead(timing_bag) as reader:
+            player = Player(reader, reader.info().topics, None, node_name="slow_read_player", context=context)
+            try:
+                assert player.wait_for_subscribers(WAIT_S) == []
+                time.sleep(MATCH_SETTLE_S)
+                assert player.play(rate=1.0) == len(OFFSETS_S)
+                assert player.wait_for_delivery(WAIT_S) == []
+            finally:
+                player.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+    assert listener.wait_for_count(len(OFFSETS_S))
+    errors = _timing_errors_s(listener, rate=1.0)
+    assert errors.max() < WORST_TIMING_ERROR_S, errors
 
 
 def test_clock_is_published_in_bag_time_while_playing(listener: Listener, timing_bag: Path) -> None:

@@ -67,3 +67,19 @@ def test_taking_waits_for_an_item_from_another_thread() -> None:
     timer.start()
     assert slot.take(timeout_s=5.0) == "frame"
     timer.join()
+
+
+def test_next_waits_for_an_item_and_close_releases_it_for_good() -> None:
+    slot: LatestSlot[str] = LatestSlot()
+    timer = threading.Timer(0.05, slot.put, args=("frame",))
+    timer.start()
+    assert slot.next() == "frame"
+    timer.join()
+    released: list[str | None] = []
+    consumer = threading.Thread(target=lambda: released.append(slot.next()))
+    consumer.start()
+    slot.close()
+    consumer.join(timeout=5.0)
+    assert released == [None]
+    slot.put("late")
+    assert slot.next() is None
