@@ -248,14 +248,23 @@ class Player(Node):
         """Wait until reliable subscribers have acknowledged everything played; the topics still unacknowledged.
 
         Without it the last messages die with this process's writers before they are delivered (CI lost a
-        bag's last message so under load). Best-effort publishers return at once.
+        bag's last message so under load). Best-effort publishers return at once. Once Ctrl-C has ended the
+        context nothing more is owed: it returns ``[]``.
         """
         deadline = time.monotonic() + timeout_s
-        return [
-            topic
-            for topic, publisher in self._topic_pubs.items()
-            if not publisher.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
-        ]
+        unacknowledged = []
+        for topic, publisher in self._topic_pubs.items():
+            if not rclpy.ok(context=self.context):
+                return []
+            try:
+                acknowledged = publisher.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
+            except RuntimeError:  # rclpy's RCLError, when Ctrl-C ends the context during the wait
+                if rclpy.ok(context=self.context):
+                    raise
+                return []
+            if not acknowledged:
+                unacknowledged.append(topic)
+        return unacknowledged
 
     def wait_for_subscribers(self, timeout_s: float) -> list[str]:
         """Wait until every played topic has a matched subscription; the topics still without one."""

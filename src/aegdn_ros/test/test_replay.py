@@ -239,6 +239,18 @@ def test_a_slow_first_read_delays_the_whole_playback_instead_of_bunching_its_sta
     assert errors.max() < WORST_TIMING_ERROR_S, errors
 
 
+def test_after_ctrl_c_has_ended_the_context_nothing_is_waited_for(timing_bag: Path) -> None:
+    context = Context()
+    rclpy.init(context=context)
+    with BagReader(timing_bag) as reader:
+        player = Player(reader, reader.info().topics, None, node_name="interrupted_player", context=context)
+        try:
+            rclpy.shutdown(context=context)  # what rclpy's SIGINT handler does
+            assert player.wait_for_delivery(WAIT_S) == []
+        finally:
+            player.destroy_node()
+
+
 def test_clock_is_published_in_bag_time_while_playing(listener: Listener, timing_bag: Path) -> None:
     listener.reset()
     result = _play(str(timing_bag), "--clock", str(CLOCK_HZ), "--wait-for-subscribers", str(WAIT_S))
