@@ -52,6 +52,9 @@ def run_node(
         status = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:  # rclpy's RCLError, when Ctrl-C ends the context just before the executor's wait
+        if rclpy.ok():
+            raise
     finally:
         # A second Ctrl-C (or a supervisor's SIGINT after the terminal's) must not cut the clean-up short.
         signal.signal(signal.SIGINT, signal.SIG_IGN)

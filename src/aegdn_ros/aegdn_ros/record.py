@@ -206,7 +206,12 @@ def _record(options: RecordOptions, executor: SingleThreadedExecutor) -> Recorde
         executor.add_node(recorder)
         try:
             while rclpy.ok() and not _duration_over(recorder, options.duration_s):
-                executor.spin_once(timeout_sec=_SPIN_TIMEOUT_S)
+                try:
+                    executor.spin_once(timeout_sec=_SPIN_TIMEOUT_S)
+                except RuntimeError:  # rclpy's RCLError, when Ctrl-C ends the context between the check and the wait
+                    if rclpy.ok():
+                        raise
+                    raise ExternalShutdownException() from None
         finally:
             executor.remove_node(recorder)
             recorder.destroy_node()

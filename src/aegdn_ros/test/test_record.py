@@ -22,6 +22,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
+from aegdn_ros import record
 from aegdn_ros.bag_io import (
     CAMERA_INFO_TOPIC,
     CAMERA_TOPICS,
@@ -169,6 +170,27 @@ def test_a_stopped_recording_still_closes_its_bag(publisher: Publisher, tmp_path
     stderr = "".join(lines)
     assert process.returncode == 0, stderr
     assert bag_info(bag).topics[HAND_POSE_TOPIC].count > 0
+
+
+def test_ctrl_c_between_the_loops_check_and_its_wait_still_closes_the_bag(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The race CI hit: rclpy's SIGINT handler shuts the context down just before a spin builds its wait set."""
+
+    class InterruptedExecutor(SingleThreadedExecutor):
+        def spin_once(self, timeout_sec: float | None = None) -> None:
+            rclpy.shutdown()  # what the SIGINT handler does
+            super().spin_once(timeout_sec)
+
+    monkeypatch.setattr(record, "SingleThreadedExecutor", InterruptedExecutor)
+    sigterm = signal.getsignal(signal.SIGTERM)
+    bag = tmp_path / "bag"
+    try:
+        status = record.main(["-o", str(bag), "--topics", HAND_POSE_TOPIC])
+    finally:
+        signal.signal(signal.SIGTERM, sigterm)
+    assert status == 0
+    assert bag_info(bag).topics == {}
 
 
 def test_an_existing_bag_is_never_overwritten(tmp_path: Path) -> None:
