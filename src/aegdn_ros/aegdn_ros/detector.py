@@ -273,6 +273,7 @@ class DetectorNode(Node):
         self._debug_pub = self.create_publisher(Image, DEBUG_IMAGE_TOPIC, OUTPUT_QUEUE_DEPTH)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, OUTPUT_QUEUE_DEPTH)
         self.create_timer(config.diagnostic_period_s, self._on_diagnostics_timer)
+        # Reentrant: a waiting call holds its group, and in the default group it would hold up the sensor callbacks.
         self.create_service(Detect, DETECT_SERVICE, self._on_detect, callback_group=ReentrantCallbackGroup())
 
     def _start_up_line(self) -> str:
@@ -535,4 +536,4 @@ class DetectorNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the detector until Ctrl-C; exit status 1 with one FATAL line when its parameters are unusable."""
-    return run_node(NODE_NAME, DetectorNode, (ParameterError,), SINGLE_THREADED, DetectorNode.prepare_shutdown, args)
+    return run_node(NODE_NAME, DetectorNode, (ParameterError,), SINGLE_THREADED, args=args)  # destroy_node closes

@@ -8,21 +8,38 @@ from __future__ import annotations
 
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import TypeVar
 
 import rclpy
+from rclpy.context import Context
 from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
 
-__all__ = ["run_node"]
+__all__ = ["run_node", "shutdown_as_interruption"]
 
 N = TypeVar("N", bound=Node)
 
 EXECUTOR_DRAIN_S = 0.1
 """rclpy 7.1's ``Executor.shutdown`` does not wait for callbacks already handed to its threads: give them
 this long before their node is destroyed, or each prints "exception was never retrieved"."""
+
+
+@contextmanager
+def shutdown_as_interruption(context: Context | None = None) -> Iterator[None]:
+    """Turn rclpy's ``RCLError`` into ``ExternalShutdownException`` when Ctrl-C has shut ``context`` down.
+
+    rclpy raises ``RCLError`` (a ``RuntimeError``), not ``ExternalShutdownException``, when the context
+    ends just before an executor builds its wait set or during a blocking call such as ``wait_for_all_acked``.
+    """
+    try:
+        yield
+    except RuntimeError:
+        if rclpy.ok(context=context):
+            raise
+        raise ExternalShutdownException() from None
 
 
 def run_node(
@@ -46,15 +63,13 @@ def run_node(
     try:
         node = make_node()
         executor.add_node(node)
-        executor.spin()
+        with shutdown_as_interruption():
+            executor.spin()
     except startup_errors as err:
         get_logger(node_name).fatal(f"cannot start: {err}")
         status = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except RuntimeError:  # rclpy's RCLError, when Ctrl-C ends the context just before the executor's wait
-        if rclpy.ok():
-            raise
     finally:
         # A second Ctrl-C (or a supervisor's SIGINT after the terminal's) must not cut the clean-up short.
         signal.signal(signal.SIGINT, signal.SIG_IGN)

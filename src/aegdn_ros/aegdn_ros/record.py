@@ -48,6 +48,7 @@ from aegdn_ros.bag_io import (
     message_class,
 )
 from aegdn_ros.errors import BagError
+from aegdn_ros.node_runner import shutdown_as_interruption
 
 __all__ = ["RecordOptions", "Recorder", "main", "parse_args", "qos_to_bag"]
 
@@ -206,12 +207,8 @@ def _record(options: RecordOptions, executor: SingleThreadedExecutor) -> Recorde
         executor.add_node(recorder)
         try:
             while rclpy.ok() and not _duration_over(recorder, options.duration_s):
-                try:
+                with shutdown_as_interruption():
                     executor.spin_once(timeout_sec=_SPIN_TIMEOUT_S)
-                except RuntimeError:  # rclpy's RCLError, when Ctrl-C ends the context between the check and the wait
-                    if rclpy.ok():
-                        raise
-                    raise ExternalShutdownException() from None
         finally:
             executor.remove_node(recorder)
             recorder.destroy_node()

@@ -43,6 +43,7 @@ from rosgraph_msgs.msg import Clock
 from aegdn_ros.bag_io import BagMessage, BagReader, TopicSummary, format_info, message_class
 from aegdn_ros.conversions import ns_to_time
 from aegdn_ros.errors import BagError
+from aegdn_ros.node_runner import shutdown_as_interruption
 
 __all__ = ["Player", "ReplayOptions", "main", "parse_args", "playback_time_s", "publisher_qos"]
 
@@ -257,10 +258,10 @@ class Player(Node):
             if not rclpy.ok(context=self.context):
                 return []
             try:
-                acknowledged = publisher.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
-            except RuntimeError:  # rclpy's RCLError, when Ctrl-C ends the context during the wait
-                if rclpy.ok(context=self.context):
-                    raise
+                with shutdown_as_interruption(self.context):
+                    remaining = Duration(seconds=max(0.0, deadline - time.monotonic()))
+                    acknowledged = publisher.wait_for_all_acked(remaining)
+            except ExternalShutdownException:
                 return []
             if not acknowledged:
                 unacknowledged.append(topic)
