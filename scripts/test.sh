@@ -17,6 +17,8 @@ set +e
 python -m pytest "$@"
 status=$?
 set -e
+# The nodes' logs are worth keeping only for a post-mortem.
+if [ "$status" -eq 0 ]; then rm -rf "$ROS_LOG_DIR"; else echo "[test] ROS logs kept in $ROS_LOG_DIR"; fi
 # pytest's 5 means no test ran: that is a failure of the suite, not a pass.
 [ "$status" -eq 5 ] && { echo "[test] no tests were collected"; exit 1; }
 exit "$status"

@@ -21,11 +21,12 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from aegdn_core.baseline import blob_grasp
 from aegdn_core.camera import CameraIntrinsics, xyz_quat_from_matrix
 from aegdn_core.datasets import read_depth_tiff, read_rgb_image
 from aegdn_core.datasets.jacquard import JacquardDepth
 from aegdn_core.errors import AegdnError, InputError
-from aegdn_core.evaluation import EvaluationResult, evaluate, save_prediction_grid, threshold_key
+from aegdn_core.evaluation import EvaluationResult, evaluate, evaluate_predictor, save_prediction_grid, threshold_key
 from aegdn_core.geometry import JACCARD_THRESHOLDS
 from aegdn_core.modality import MODALITIES
 from aegdn_core.pipeline import Detection, DetectorConfig, GraspDetector, default_weights_path
@@ -118,6 +119,7 @@ def _train_command(args: argparse.Namespace) -> int:
         max_minutes=args.max_minutes,
         output_dir=str(args.out),
         resume=args.resume,
+        init_weights=str(args.init_weights) if args.init_weights else "",
         progress=not args.no_progress,
     )
     dataset = open_dataset(args.dataset, args.root, args.depth_map)
@@ -169,6 +171,12 @@ def _add_train_parser(subparsers: Any) -> None:
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--out", type=Path, default=Path(d.output_dir), help="output folder")
     parser.add_argument("--resume", action="store_true", help="continue from the output folder's last checkpoint")
+    parser.add_argument(
+        "--init-weights",
+        type=Path,
+        default=None,
+        help="fine-tune: start from these weights (same architecture) with a fresh optimizer and schedule",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_guarded("train", _train_command))
 
@@ -187,6 +195,9 @@ def _evaluate_command(args: argparse.Namespace) -> int:
     dataset = open_dataset(args.dataset, args.root, args.depth_map)
     indices = None if args.all else split_indices(dataset, args.split, args.test_fraction, args.split_seed).test
     result = evaluate(detector, dataset, indices, batch_size=args.batch_size, progress=not args.json)
+    baseline = None
+    if args.baseline:
+        baseline = evaluate_predictor(lambda sample: blob_grasp(sample.depth_m), dataset, indices)
     if args.grid is not None:
         records = result.records[: args.grid_images]
         samples = [dataset.load(record.index) for record in records]
@@ -206,11 +217,15 @@ def _evaluate_command(args: argparse.Namespace) -> int:
                     "dataset": args.dataset,
                     "split": "all" if args.all else args.split,
                     "weights": str(weights),
+                    **({"baseline": baseline.summary()} if baseline is not None else {}),
                 }
             )
         )
     else:
         _print_table(result)
+        if baseline is not None:
+            _write("depth-only blob baseline (aegdn_core.baseline), same images and rule:")
+            _print_table(baseline)
         if args.grid is not None:
             _write(f"grid: {args.grid}")
     return 0
@@ -224,6 +239,11 @@ def _add_evaluate_parser(subparsers: Any) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--grid", type=Path, default=None, help="write a PNG grid of predictions and truths")
     parser.add_argument("--grid-images", type=int, default=16, help="images in the grid")
+    parser.add_argument(
+        "--baseline",
+        action="store_true",
+        help="also score a depth-only geometric grasp (largest blob's centroid, across its minor axis)",
+    )
     parser.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     parser.set_defaults(handler=_guarded("evaluate", _evaluate_command))
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,6 +48,7 @@ __all__ = [
     "EvaluationResult",
     "ImageEvaluation",
     "evaluate",
+    "evaluate_predictor",
     "save_prediction_grid",
     "threshold_key",
 ]
@@ -195,22 +196,44 @@ def evaluate(
             maps = [o.float().cpu().numpy() for o in outputs]
             for k, (index, sample, crop) in enumerate(zip(batch_indices, samples, crops, strict=True)):
                 grasp = best_grasp(*(m[k, 0] for m in maps), config=config.postprocess, crop=crop)
-                records.append(
-                    ImageEvaluation(
-                        index=index,
-                        sample_id=sample.sample_id,
-                        object_id=sample.object_id,
-                        prediction=grasp,
-                        truth_count=len(sample.rectangles),
-                        correct=tuple(is_grasp_correct(grasp.rectangle, sample.rectangles, t) for t in thresholds),
-                        best_iou=_best_iou(grasp.rectangle, sample.rectangles),
-                    )
-                )
+                records.append(_scored(index, sample, grasp, thresholds))
     finally:
         model.train(was_training)
     result = EvaluationResult.from_records(records, thresholds)
     _LOG.debug("evaluated %d images: %s", result.images, result.summary()["accuracy"])
     return result
+
+
+def evaluate_predictor(
+    predict: Callable[[GraspSample], DetectedGrasp],
+    dataset: GraspDataset,
+    indices: Sequence[int] | None = None,
+    thresholds: Sequence[float] = JACCARD_THRESHOLDS,
+) -> EvaluationResult:
+    """Top-1 accuracy of any grasp predictor (original image pixels in, as :func:`evaluate` scores a network).
+
+    For yardsticks such as :func:`aegdn_core.baseline.blob_grasp`, which need no crop and no model.
+    """
+    chosen = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
+    if not chosen:
+        raise DatasetError("an evaluation needs at least one sample index")
+    records = []
+    for index in chosen:
+        sample = dataset.load(index)
+        records.append(_scored(index, sample, predict(sample), thresholds))
+    return EvaluationResult.from_records(records, thresholds)
+
+
+def _scored(index: int, sample: GraspSample, grasp: DetectedGrasp, thresholds: Sequence[float]) -> ImageEvaluation:
+    return ImageEvaluation(
+        index=index,
+        sample_id=sample.sample_id,
+        object_id=sample.object_id,
+        prediction=grasp,
+        truth_count=len(sample.rectangles),
+        correct=tuple(is_grasp_correct(grasp.rectangle, sample.rectangles, t) for t in thresholds),
+        best_iou=_best_iou(grasp.rectangle, sample.rectangles),
+    )
 
 
 def _draw_truths(image: NDArray[np.uint8], rectangles: Sequence[GraspRectangle]) -> NDArray[np.uint8]:

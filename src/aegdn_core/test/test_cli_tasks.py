@@ -93,6 +93,12 @@ def test_evaluate_json_prints_one_object_with_images_and_accuracy_fractions(
     assert set(report["accuracy"]) == {"0.25", "0.30", "0.35"}
     assert all(0.0 <= value <= 1.0 for value in report["accuracy"].values())
     assert report["split"] == "object"
+    assert "baseline" not in report
+    assert _run([*argv, "--split", "object", "--json", "--device", "cpu", "--baseline"]) == 0
+    with_baseline = json.loads(capsys.readouterr().out)
+    assert with_baseline["accuracy"] == report["accuracy"]
+    assert with_baseline["baseline"]["images"] == 2
+    assert set(with_baseline["baseline"]["accuracy"]) == {"0.25", "0.30", "0.35"}
 
 
 def test_evaluate_all_scores_every_sample_and_writes_a_grid(
@@ -115,6 +121,10 @@ def test_evaluate_prints_a_table_by_default(
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "images  2"
     assert [line.split()[0] for line in lines[2:]] == ["0.25", "0.30", "0.35"]
+    assert _run([*argv, "--test-fraction", "0.34", "--baseline"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[5].startswith("depth-only blob baseline")
+    assert [line.split()[0] for line in lines[8:]] == ["0.25", "0.30", "0.35"]
 
 
 def test_evaluate_without_weights_uses_the_shipped_ones(
@@ -147,6 +157,15 @@ def test_train_runs_and_reports_its_checkpoints(
     assert (out / "last.safetensors").is_file()
     config = json.loads((out / "train_config.json").read_text())
     assert (config["attention"], config["hourglass"], config["modality"]) == (False, False, "depth")
+    assert config["init_weights"] == ""
+    # A fine-tune of those weights in another folder; weights of another architecture are refused.
+    tuned = tmp_path / "tuned"
+    start = str(out / "last.safetensors")
+    fine_tune = [*settings, *flags, "--device", "cpu", "--modality", "depth", "--init-weights", start]
+    assert _run([*argv[:-1], str(tuned), *fine_tune]) == 0
+    assert json.loads((tuned / "train_config.json").read_text())["init_weights"] == start
+    assert _run([*argv[:-1], str(tmp_path / "other"), *fine_tune, "--dense-layers", "2"]) == cli_tasks.EXIT_FAILED
+    assert "cannot start from" in capsys.readouterr().err
 
 
 def test_train_reports_an_invalid_setting_with_status_two(

@@ -19,6 +19,7 @@ from aegdn_core.evaluation import (
     EvaluationResult,
     ImageEvaluation,
     evaluate,
+    evaluate_predictor,
     save_prediction_grid,
     threshold_key,
 )
@@ -177,6 +178,24 @@ def test_a_result_needs_records() -> None:
 def test_evaluate_needs_indices() -> None:
     with pytest.raises(DatasetError, match="at least one sample index"):
         evaluate(_detector(0.0), _Samples([(TRUTH,)]), indices=[])
+
+
+def test_any_predictor_is_scored_by_the_same_rule_on_the_chosen_images() -> None:
+    shifted = GraspRectangle(TRUTH.center_x + 30, TRUTH.center_y, TRUTH.angle_rad, TRUTH.opening_px, TRUTH.jaw_px)
+    samples = _Samples([(TRUTH,), (shifted,), (TRUTH,)])
+    seen: list[str] = []
+
+    def predict(sample: GraspSample) -> DetectedGrasp:
+        seen.append(sample.sample_id)
+        return DetectedGrasp(TRUTH, 1.0)
+
+    result = evaluate_predictor(predict, samples, indices=[1, 2])
+    assert seen == ["s1", "s2"]
+    assert [record.correct for record in result.records] == [(False, False, False), (True, True, True)]
+    assert result.accuracy == pytest.approx((0.5, 0.5, 0.5))
+    assert result.records[1].best_iou == pytest.approx(1.0)
+    with pytest.raises(DatasetError, match="at least one sample index"):
+        evaluate_predictor(predict, samples, indices=[])
 
 
 def test_evaluate_needs_a_positive_batch_size() -> None:

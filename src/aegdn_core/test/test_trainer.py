@@ -248,6 +248,33 @@ def test_a_folder_that_holds_a_run_is_not_overwritten(tmp_path: Path, dataset: J
         train(_config(tmp_path, epochs=1), dataset)
 
 
+def test_a_fine_tune_starts_from_the_given_weights_with_fresh_counters(
+    tmp_path: Path, dataset: JacquardDataset
+) -> None:
+    first = train(_config(tmp_path / "first", epochs=2), dataset)
+    start = dict(load_checkpoint(first.last_checkpoint).model.named_parameters())
+    # Another seed (so another initialisation) and a negligible step: what is saved is what was loaded.
+    # Batch-norm statistics move with any step, so only the parameters are compared.
+    tuned = train(
+        _config(tmp_path / "tuned", epochs=1, seed=1, learning_rate=1e-9, init_weights=str(first.last_checkpoint)),
+        dataset,
+    )
+    assert [(line["epoch"], line["step"]) for line in _metrics(tuned)] == [(1, 1)]
+    assert _metrics(tuned)[0]["lr"] == pytest.approx(1e-9)
+    tuned_state = dict(load_checkpoint(tuned.last_checkpoint).model.named_parameters())
+    for name, tensor in start.items():
+        torch.testing.assert_close(tuned_state[name], tensor, rtol=0, atol=1e-6, msg=name)
+    fresh = train(_config(tmp_path / "fresh", epochs=1, seed=1, learning_rate=1e-9), dataset)
+    fresh_state = dict(load_checkpoint(fresh.last_checkpoint).model.named_parameters())
+    assert any(not torch.allclose(fresh_state[name], tensor, atol=1e-3) for name, tensor in start.items())
+
+
+def test_a_fine_tune_refuses_weights_of_another_architecture(tmp_path: Path, dataset: JacquardDataset) -> None:
+    first = train(_config(tmp_path / "first", epochs=1), dataset)
+    with pytest.raises(CheckpointError, match=r"cannot start from .* the config asks for"):
+        train(_config(tmp_path / "tuned", dense_layers=2, init_weights=str(first.last_checkpoint)), dataset)
+
+
 def test_resume_needs_a_last_checkpoint(tmp_path: Path, dataset: JacquardDataset) -> None:
     with pytest.raises(CheckpointError, match=r"cannot resume: .* does not exist"):
         train(_config(tmp_path, resume=True), dataset)

@@ -35,6 +35,7 @@ __all__ = [
     "approach_tilt_rad",
     "check_grasp",
     "closing_pose",
+    "commanded_opening_m",
     "hand_pose_from_grasp",
     "plan_pick",
     "rotation_between_rad",
@@ -220,7 +221,7 @@ def check_grasp(target: GraspTarget, config: PickConfig) -> GraspCheck:
         )
     if not math.isfinite(target.opening_m) or target.opening_m < 0.0:
         return GraspCheck(False, f"opening {target.opening_m} m is not a non-negative width")
-    if target.opening_m > config.max_opening_m + config.opening_overshoot_m:
+    if commanded_opening_m(target.opening_m, config) is None:
         return GraspCheck(
             False,
             f"opening {target.opening_m:.3f} m exceeds the gripper's maximum {config.max_opening_m:.3f} m"
@@ -263,8 +264,20 @@ def plan_pick(
     pregrasp_hand[:3, 3] -= config.pregrasp_distance_m * grasp_hand[:3, 2]
     lift_hand = grasp_hand.copy()
     lift_hand[2, 3] += config.lift_distance_m
-    opening_m = min(config.max_opening_m, max(0.0, target.opening_m) + config.opening_margin_m)
+    opening_m = commanded_opening_m(target.opening_m, config)
+    if opening_m is None:
+        opening_m = config.max_opening_m
     return PickPlan(closing, pregrasp_hand, grasp_hand, lift_hand, opening_m)
+
+
+def commanded_opening_m(opening_m: float, config: PickConfig) -> float | None:
+    """The opening the gripper is sent for a grasp of ``opening_m``: plus the margin, capped at the gripper.
+
+    None when the grasp is wider than the gripper by more than ``opening_overshoot_m``: it is refused.
+    """
+    if opening_m > config.max_opening_m + config.opening_overshoot_m:
+        return None
+    return min(config.max_opening_m, max(0.0, opening_m) + config.opening_margin_m)
 
 
 def select_grasp(targets: Sequence[GraspTarget], config: PickConfig) -> tuple[int | None, list[GraspCheck]]:

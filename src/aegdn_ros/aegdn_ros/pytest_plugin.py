@@ -35,7 +35,9 @@ def pytest_sessionstart(session: pytest.Session) -> None:
             "refusing to run: ROS_AUTOMATIC_DISCOVERY_RANGE must be LOCALHOST "
             f"(it is {discovery_range!r}); source scripts/env.sh or run scripts/test.sh"
         )
-    os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="aegdn-test-roslog-"))
+    if "ROS_LOG_DIR" not in os.environ:
+        os.environ["ROS_LOG_DIR"] = tempfile.mkdtemp(prefix="aegdn-test-roslog-")
+        session.config.stash[_own_log_dir_key] = os.environ["ROS_LOG_DIR"]
     session.config.stash[_shm_before_key] = _fastdds_shm_files()
 
 
@@ -45,6 +47,11 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     fastdds = shutil.which("fastdds")
     if fastdds and _fastdds_shm_files() - before:
         subprocess.run([fastdds, "shm", "clean"], check=False, capture_output=True, timeout=30)
+    own_log_dir = session.config.stash.get(_own_log_dir_key, None)
+    if own_log_dir is not None and exitstatus == pytest.ExitCode.OK:
+        # Logs of a green run help no one; a red run's stay for the post-mortem.
+        shutil.rmtree(own_log_dir, ignore_errors=True)
 
 
 _shm_before_key = pytest.StashKey[set]()
+_own_log_dir_key = pytest.StashKey[str]()

@@ -15,6 +15,7 @@ from aegdn_ros.pick_planning import (
     approach_tilt_rad,
     check_grasp,
     closing_pose,
+    commanded_opening_m,
     hand_pose_from_grasp,
     plan_pick,
     rotation_between_rad,
@@ -259,3 +260,12 @@ def test_a_grasp_a_little_wider_than_the_gripper_runs_fully_open_and_a_much_wide
     assert not verdict.accepted
     assert "by more than 0.030 m" in verdict.reason
     assert not check_grasp(slightly, PickConfig(opening_overshoot_m=0.0)).accepted
+
+
+def test_the_commanded_opening_adds_the_margin_caps_at_the_gripper_and_refuses_beyond_the_overshoot() -> None:
+    config = PickConfig(opening_margin_m=0.01, opening_overshoot_m=0.03, max_opening_m=0.08)
+    assert commanded_opening_m(0.04, config) == pytest.approx(0.05)
+    assert commanded_opening_m(0.075, config) == pytest.approx(0.08)
+    assert commanded_opening_m(0.11, config) == pytest.approx(0.08)
+    assert commanded_opening_m(0.111, config) is None
+    assert commanded_opening_m(-0.01, config) == pytest.approx(0.01)

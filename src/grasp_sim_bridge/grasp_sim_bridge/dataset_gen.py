@@ -65,6 +65,7 @@ __all__ = [
     "generate_dataset",
     "main",
     "plan_scene",
+    "read_generator_config",
     "read_ledger",
     "render_view",
     "view_hand_pose",
@@ -95,7 +96,9 @@ _QUIET_LOGGERS = ("grasp_sim_bridge.rendering", "grasp_sim_bridge.world", "grasp
 
 
 def _default_label_config() -> LabelConfig:
-    return LabelConfig(centres_per_object=4, max_trials_per_scene=10)
+    # Dense labels: with 4 centres and 10 trials a scene (about 9 labels) a correct grasp between the
+    # labelled centres scored as a miss; the same 200 test views went from 73.5 % to 89.5 % with 33 (DATASET.md).
+    return LabelConfig(centres_per_object=16, max_trials_per_scene=64)
 
 
 def _default_hand_config() -> FloatingHandConfig:
@@ -158,6 +161,21 @@ class GeneratorConfig:
         settings["sim"] = asdict(self.sim_config())
         settings["generator_version"] = GENERATOR_VERSION
         return json.loads(json.dumps(settings))
+
+    @classmethod
+    def from_settings(cls, settings: dict[str, Any], scenes: int = 1) -> GeneratorConfig:
+        """The config that :meth:`content_settings` wrote (with ``scenes`` scenes); refuses any other."""
+        try:
+            values = {k: v for k, v in settings.items() if k not in ("sim", "generator_version")}
+            label = LabelConfig(**values.pop("label"))
+            hand = FloatingHandConfig(**values.pop("hand"))
+            values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+            config = cls(scenes=scenes, label=label, hand=hand, **values)
+        except (KeyError, TypeError) as err:
+            raise DatasetError(f"unreadable generator settings: {err}") from err
+        if config.content_settings() != settings:
+            raise DatasetError("the generator settings come from another generator version or simulator settings")
+        return config
 
 
 @dataclass(frozen=True)
@@ -618,6 +636,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", action="store_true", help="continue a set in OUT (same settings)")
     parser.add_argument("--renderer", choices=("tiny", "egl", "auto"), default="tiny")
     parser.add_argument("--trials-per-scene", type=int, default=None, help="floating-hand trials per scene")
+    parser.add_argument(
+        "--centres-per-object", type=int, default=None, help="grasp centres drawn on each object's mask"
+    )
     parser.add_argument("--clutter-fraction", type=float, default=None, help="fraction of scenes with 2-4 objects")
     parser.add_argument("--check-labels", type=int, default=50, help="labels to re-run with the full arm (0: none)")
     parser.add_argument("--check-only", action="store_true", help="only run the full-arm label check on OUT")
@@ -630,9 +651,19 @@ def _config_from_args(args: argparse.Namespace) -> GeneratorConfig:
     config = GeneratorConfig(scenes=args.scenes, seed=args.seed, split=args.split, renderer=args.renderer)
     if args.trials_per_scene is not None:
         config = replace(config, label=replace(config.label, max_trials_per_scene=args.trials_per_scene))
+    if args.centres_per_object is not None:
+        config = replace(config, label=replace(config.label, centres_per_object=args.centres_per_object))
     if args.clutter_fraction is not None:
         config = replace(config, clutter_fraction=args.clutter_fraction)
     return config
+
+
+def read_generator_config(out_dir: str | os.PathLike[str]) -> GeneratorConfig:
+    """The config a generated set under ``out_dir`` was made with (its scene count: the ledger's)."""
+    path = Path(out_dir) / LEDGER_DIR / SETTINGS_NAME
+    if not path.is_file():
+        raise DatasetError(f"no generated set under {out_dir} (no {LEDGER_DIR}/{SETTINGS_NAME})")
+    return GeneratorConfig.from_settings(json.loads(path.read_text(encoding="utf-8")))
 
 
 def _check_settings(config: GeneratorConfig, out_dir: Path) -> None:

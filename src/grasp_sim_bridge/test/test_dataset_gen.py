@@ -30,6 +30,7 @@ from grasp_sim_bridge.dataset_gen import (
     generate_dataset,
     main,
     plan_scene,
+    read_generator_config,
     read_ledger,
     view_hand_pose,
 )
@@ -201,6 +202,18 @@ def test_invalid_generator_settings_are_refused(kwargs: dict, match: str) -> Non
         replace(TINY, **kwargs)
 
 
+def test_a_sets_settings_read_back_as_its_config_and_others_are_refused(tiny_set: tuple[Path, dict[int, dict]]) -> None:
+    root, _ = tiny_set
+    assert read_generator_config(root) == replace(TINY, scenes=1)  # the scene count is the ledger's, not a setting
+    settings = TINY.content_settings()
+    with pytest.raises(DatasetError, match="another generator version"):
+        GeneratorConfig.from_settings({**settings, "generator_version": "0.1"})
+    with pytest.raises(DatasetError, match="unreadable generator settings"):
+        GeneratorConfig.from_settings({k: v for k, v in settings.items() if k != "label"})
+    with pytest.raises(DatasetError, match="no generated set"):
+        read_generator_config(root / "absent")
+
+
 def test_a_negative_scene_index_is_refused() -> None:
     with pytest.raises(InputError, match="scene index must be >= 0"):
         plan_scene(TINY, -1)
@@ -218,6 +231,8 @@ def test_command_writes_a_set_and_its_card_with_the_full_arm_check(tmp_path: Pat
         "3",
         "--trials-per-scene",
         "3",
+        "--centres-per-object",
+        "2",
         "--check-labels",
         "1",
         "--no-progress",
@@ -229,6 +244,9 @@ def test_command_writes_a_set_and_its_card_with_the_full_arm_check(tmp_path: Pat
     assert card["counts"]["scenes"] == 1
     assert card["split"] == "train"
     assert card["label_check"]["labels_tried"] == 1
+    label_settings = card["settings"]["label"]
+    assert (label_settings["centres_per_object"], label_settings["max_trials_per_scene"]) == (2, 3)
+    assert card["counts"]["candidates_tried"] <= 3
     assert card["label_check"]["depth_reproduction_max_abs_m"] == 0.0
     assert "--scenes 1" in card["command"]
     assert read_depth_tiff(next(tmp_path.rglob("*_perfect_depth.tiff"))).shape == (480, 640)

@@ -105,7 +105,9 @@ class TrainConfig:
     Run: ``seed`` (weights and shuffling), ``device`` ("auto", "cpu", "cuda", "cuda:N"),
     ``precision`` ("fp32", or "bf16" autocast for the forward pass; the loss is always float32),
     ``max_steps`` (total optimizer steps, 0 = no limit), ``max_minutes`` (wall time of this start,
-    0 = no limit), ``output_dir``, ``resume`` (continue from ``output_dir``'s last checkpoint).
+    0 = no limit), ``output_dir``, ``resume`` (continue from ``output_dir``'s last checkpoint),
+    ``init_weights`` (a fine-tune: start from this checkpoint's weights, same architecture, with a
+    fresh optimiser, schedule and counters; a resumed run continues its own weights instead).
     """
 
     modality: Modality = "rgbd"
@@ -136,6 +138,7 @@ class TrainConfig:
     max_minutes: float = 0.0
     output_dir: str = "runs/aegdn"
     resume: bool = False
+    init_weights: str = ""
     progress: bool = True
     tensorboard: bool = True
 
@@ -381,6 +384,21 @@ def _resume(
     return progress
 
 
+def _load_initial_weights(weights: Path, model: AEGDN, config: TrainConfig) -> None:
+    loaded = load_checkpoint(weights)
+    if loaded.config != config.model_config:
+        raise CheckpointError(
+            f"cannot start from {weights}: it holds {loaded.config}, the config asks for {config.model_config}"
+        )
+    model.load_state_dict(loaded.model.state_dict())
+    _LOG.info(
+        "starting from the weights of %s (its epoch %s, step %s)",
+        weights,
+        loaded.metadata.get("epoch", "?"),
+        loaded.metadata.get("step", "?"),
+    )
+
+
 def _train_step(
     net: nn.Module,
     optimizer: Optimizer,
@@ -535,6 +553,8 @@ class _Run:
         if config.resume:
             self.progress = _resume(self.output_dir, self.model, self.optimizer, self.scheduler, config)
         else:
+            if config.init_weights:
+                _load_initial_weights(Path(config.init_weights), self.model, config)
             self.progress = _Progress()
         self.previous_elapsed_s = self.progress.elapsed_s
         self.previous_train_s = self.progress.train_s
