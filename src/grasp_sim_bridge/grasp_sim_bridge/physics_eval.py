@@ -20,7 +20,7 @@ import json
 import logging
 import multiprocessing
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +29,11 @@ from tqdm import tqdm
 
 from aegdn_core.baseline import blob_grasp
 from aegdn_core.camera import CameraIntrinsics
+from aegdn_core.datasets import DEFAULT_TEST_FRACTION
 from aegdn_core.errors import AegdnError, DatasetError, InputError
 from aegdn_core.grasp import GraspRectangle
 from aegdn_core.pipeline import GraspDetector, default_weights_path
+from aegdn_core.training.data import open_dataset, split_indices
 from aegdn_ros.pick_planning import PickConfig, commanded_opening_m
 from grasp_sim_bridge.dataset_gen import GeneratorConfig, plan_scene, read_generator_config, read_ledger, render_view
 from grasp_sim_bridge.label_check import wilson_interval
@@ -39,7 +41,7 @@ from grasp_sim_bridge.labelling import rectangle_grasp_pose
 from grasp_sim_bridge.records import Frame
 from grasp_sim_bridge.world import SimWorld
 
-__all__ = ["PREDICTORS", "compare", "evaluate_in_physics", "main", "run_trial"]
+__all__ = ["PREDICTORS", "compare", "evaluate_in_physics", "main", "run_trial", "validation_views"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -137,15 +139,21 @@ def evaluate_in_physics(
     weights: str | None = None,
     workers: int = 1,
     progress: bool = True,
+    views: Collection[str] | None = None,
 ) -> dict[str, Any]:
-    """The first ``scenes`` written scenes of the set under ``root``, each predictor's grasp executed once."""
+    """The first ``scenes`` written scenes of the set under ``root`` (of ``views``, sample ids, if given),
+    each predictor's grasp executed once."""
     unknown = sorted(set(predictors) - set(PREDICTORS))
     if unknown or not predictors:
         raise InputError(f"predictors must be among {PREDICTORS}, got {list(predictors)}")
     if scenes < 1 or workers < 1:
         raise InputError("scenes and workers must be >= 1")
     config = read_generator_config(root)
-    entries = [entry for _, entry in sorted(read_ledger(root).items()) if entry["written"]][:scenes]
+    entries = [
+        entry
+        for _, entry in sorted(read_ledger(root).items())
+        if entry["written"] and (views is None or f"{entry['view_id']}_{entry['object_id']}" in views)
+    ][:scenes]
     if not entries:
         raise DatasetError(f"no written scenes under {root}")
     jobs = [(config, entry, name) for entry in entries for name in predictors]
@@ -172,12 +180,25 @@ def evaluate_in_physics(
     }
 
 
+def validation_views(root: str | Path) -> frozenset[str]:
+    """Sample ids of the views an image-wise ``aegdn train`` of ``root`` holds out (never trained on)."""
+    dataset = open_dataset("synthetic", root)
+    held_out = split_indices(dataset, "image", DEFAULT_TEST_FRACTION, 0).test
+    return frozenset(dataset.sample_ids[index] for index in held_out)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="physics_eval", description="execute each predictor's top-1 grasp with the arm on a set's rebuilt scenes"
     )
     parser.add_argument("--root", required=True, help="a set written by dataset_gen")
     parser.add_argument("--scenes", type=int, default=200, help="its first N written scenes")
+    parser.add_argument(
+        "--views",
+        choices=("all", "validation"),
+        default="all",
+        help="validation: only the views aegdn train --split image holds out (its default fraction and seed)",
+    )
     parser.add_argument("--predictors", nargs="+", choices=PREDICTORS, default=list(PREDICTORS))
     parser.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
@@ -191,8 +212,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
+        views = validation_views(args.root) if args.views == "validation" else None
         report = evaluate_in_physics(
-            args.root, args.scenes, args.predictors, args.weights, args.workers, not args.no_progress
+            args.root, args.scenes, args.predictors, args.weights, args.workers, not args.no_progress, views
         )
     except AegdnError as err:
         _LOG.error("%s", err)

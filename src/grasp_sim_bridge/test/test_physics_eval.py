@@ -64,6 +64,11 @@ def test_the_command_runs_each_predictor_once_per_scene(tiny_set: tuple[Path, di
     assert report["scenes"] == 1
     assert report["summary"]["blob"]["trials"] == 1
     assert [r["predictor"] for r in report["results"]] == ["blob"]
+    # Only the chosen views are run.
+    only = {report["results"][0]["sample_id"]}
+    assert evaluate_in_physics(root, 5, ["blob"], progress=False, views=only)["scenes"] == 1
+    with pytest.raises(DatasetError, match="no written scenes"):
+        evaluate_in_physics(root, 5, ["blob"], progress=False, views=frozenset({"000999_absent"}))
     out = tmp_path / "trials.json"
     assert main(["--root", str(root), "--scenes", "1", "--predictors", "blob", "--no-progress", "--out", str(out)]) == 0
     assert out.is_file()
