@@ -40,14 +40,17 @@ _HALF_PI_INSIDE_F32 = float(np.nextafter(np.float32(math.pi / 2), np.float32(0.0
 
 @dataclass(frozen=True)
 class PostprocessConfig:
-    """Settings of map decoding and peak finding; defaults are those of SPEC §5.
+    """Settings of map decoding and peak finding; defaults are those of SPEC §5 except ``quality_sigma_px``.
 
-    A sigma of 0 switches that smoothing off. ``ignore_border_px`` network pixels along each edge of
+    ``quality_sigma_px`` is 8 instead of SPEC's 2: with our 180 px input and small objects the
+    wider blur moves the peak from the rim of the graspable region to its middle, and the shipped
+    weights' top-1 grasps then held with the arm on 170 instead of 148 of 200 validation views
+    (``physics_eval``; weights/README.md). A sigma of 0 switches that smoothing off. ``ignore_border_px`` network pixels along each edge of
     the quality map can never hold a grasp: the outermost outputs see mostly padding, and a trained
     network can leave spurious maxima there (seen in the corner of our synthetic-trained maps).
     """
 
-    quality_sigma_px: float = 2.0
+    quality_sigma_px: float = 8.0
     angle_sigma_px: float = 2.0
     width_sigma_px: float = 1.0
     min_peak_distance_px: int = 20

@@ -26,6 +26,7 @@ from aegdn_core.evaluation import (
 from aegdn_core.grasp import DetectedGrasp, GraspRectangle
 from aegdn_core.model import ModelConfig, build_model
 from aegdn_core.pipeline import DetectorConfig, GraspDetector
+from aegdn_core.postprocess import PostprocessConfig
 from aegdn_core.training.data import GraspTrainingData, open_dataset
 
 NETWORK_PX = 48
@@ -278,6 +279,10 @@ class _Oracle(nn.Module):
 def test_training_targets_read_as_predictions_are_correct_on_real_samples(kind: str) -> None:
     dataset = open_dataset(kind, REAL_DATA / kind)  # type: ignore[arg-type]
     data = GraspTrainingData(dataset, list(range(len(dataset))), "rgbd", 300)
-    result = evaluate(GraspDetector(_Oracle(data), ModelConfig(), backend="eager"), dataset, batch_size=2)
+    # SPEC's 2 px blur: the default 8 px one is tuned for a network's maps and may merge two
+    # neighbouring target rectangles of these large real objects into one peak between them.
+    spec_blur = DetectorConfig(postprocess=PostprocessConfig(quality_sigma_px=2.0))
+    detector = GraspDetector(_Oracle(data), ModelConfig(), spec_blur, backend="eager")
+    result = evaluate(detector, dataset, batch_size=2)
     assert result.images == len(dataset)
     assert result.accuracy == (1.0, 1.0, 1.0)

@@ -22,7 +22,8 @@ from aegdn_core.postprocess import (
 from aegdn_core.preprocess import CropResize
 
 SIZE_PX = 100
-CONFIG = PostprocessConfig()
+# SPEC §5's blur: these maps' blobs are drawn for it (the default blurs quality 4x wider).
+CONFIG = PostprocessConfig(quality_sigma_px=2.0)
 # (row, column), peak quality, angle, opening in pixels
 BLOB_A = ((30, 25), 0.9, None, 60.0)  # angle alternates between +89 and -89 degrees
 BLOB_B = ((70, 75), 0.6, math.radians(30.0), 30.0)
@@ -53,10 +54,24 @@ def two_blob_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return quality, np.cos(2 * angle), np.sin(2 * angle), width
 
 
-def test_default_config_uses_the_reference_values() -> None:
-    assert (CONFIG.quality_sigma_px, CONFIG.angle_sigma_px, CONFIG.width_sigma_px) == (2.0, 2.0, 1.0)
-    assert (CONFIG.min_peak_distance_px, CONFIG.quality_threshold) == (20, 0.2)
-    assert (CONFIG.width_scale_px, CONFIG.jaw_to_opening_ratio) == (150.0, 0.5)
+def test_default_config_uses_the_reference_values_but_a_wider_quality_blur() -> None:
+    default = PostprocessConfig()
+    assert (default.quality_sigma_px, default.angle_sigma_px, default.width_sigma_px) == (8.0, 2.0, 1.0)
+    assert (default.min_peak_distance_px, default.quality_threshold) == (20, 0.2)
+    assert (default.width_scale_px, default.jaw_to_opening_ratio) == (150.0, 0.5)
+
+
+def test_the_wider_default_blur_moves_the_peak_from_a_rim_spot_to_the_middle_of_the_region() -> None:
+    # A graspable region (a disc of quality 0.8) with one slightly better spot on its rim.
+    rows, columns = np.mgrid[0:SIZE_PX, 0:SIZE_PX]
+    quality = np.where((rows - 50) ** 2 + (columns - 50) ** 2 <= 14**2, 0.8, 0.0)
+    quality[48:53, 58:63] = 1.0
+    zeros = np.zeros_like(quality)
+    maps = (quality, zeros + 1.0, zeros, zeros + 0.2)
+    spec = best_grasp(*maps, config=CONFIG).rectangle
+    wide = best_grasp(*maps, config=PostprocessConfig()).rectangle
+    assert (spec.center_x, spec.center_y) == pytest.approx((60, 50), abs=1.0)  # on the rim spot
+    assert (wide.center_x, wide.center_y) == pytest.approx((50, 50), abs=3.0)
 
 
 def test_two_blobs_give_two_grasps_best_first_with_their_angle_and_width() -> None:
