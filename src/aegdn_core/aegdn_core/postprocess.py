@@ -45,7 +45,8 @@ class PostprocessConfig:
     ``quality_sigma_px`` is 8 instead of SPEC's 2: with our 180 px input and small objects the
     wider blur moves the peak from the rim of the graspable region to its middle, and the shipped
     weights' top-1 grasps then held with the arm on 170 instead of 148 of 200 validation views
-    (``physics_eval``; weights/README.md). A sigma of 0 switches that smoothing off. ``ignore_border_px`` network pixels along each edge of
+    (``physics_eval``; weights/README.md). A sigma of 0 switches that smoothing off.
+    ``ignore_border_px`` network pixels along each edge of
     the quality map can never hold a grasp: the outermost outputs see mostly padding, and a trained
     network can leave spurious maxima there (seen in the corner of our synthetic-trained maps).
     """
