@@ -126,8 +126,10 @@ BRIDGE_PARAMETERS: tuple[BridgeParameter, ...] = (
     BridgeParameter("seed", 0, "Seed of the first scene (later scenes come from reset_scene)."),
     BridgeParameter("object_count", 1, "Objects in the first scene; 0 starts with an empty table."),
     BridgeParameter("split", "test", "Object split of the first scene: test (held-out objects) or train."),
-    BridgeParameter("renderer", "auto", "auto (EGL plugin if it loads, else tiny), egl or tiny."),
-    BridgeParameter("randomize_appearance", False, "Random light per frame and random colours per scene."),
+    # The synthetic set's rendering: the shipped weights held 88 of 100 loop trials with it, 75 with EGL and
+    # fixed colours (weights/README.md).
+    BridgeParameter("renderer", "tiny", "tiny (as the synthetic set), egl, or auto (EGL if it loads, else tiny)."),
+    BridgeParameter("randomize_appearance", True, "Random light per frame, colours per scene (as the synthetic set)."),
     BridgeParameter("depth_noise_std", 0.0, "Standard deviation (m) of Gaussian noise on valid depth pixels."),
     BridgeParameter("image_width", 640, "Camera image width (px)."),
     BridgeParameter("image_height", 480, "Camera image height (px)."),
