@@ -59,9 +59,10 @@ def blob_grasp(depth_m: NDArray[np.floating], config: BlobGraspConfig | None = N
     if mask is None:
         return fallback
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
-    if count < 2 or stats[1:, cv2.CC_STAT_AREA].max() < _MIN_BLOB_PIXELS:
+    areas = stats[1:, cv2.CC_STAT_AREA]  # label 0 is the background
+    if count < 2 or areas.max() < _MIN_BLOB_PIXELS:
         return fallback
-    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    largest = 1 + int(np.argmax(areas))
     rows, columns = np.nonzero(labels == largest)
     # Pixel (x, y) is the centre of column x, row y, as in the rest of the package.
     points = np.stack([columns, rows], axis=1).astype(np.float64)

@@ -171,9 +171,7 @@ def evaluate(
     runs in eval mode on its own device, in float32; its train/eval mode is restored afterwards.
     """
     model, model_config, config, device = _resolve(model_or_detector, detector_config)
-    chosen = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
-    if not chosen:
-        raise DatasetError("an evaluation needs at least one sample index")
+    chosen = _chosen_indices(dataset, indices)
     if batch_size < 1:
         raise InputError(f"batch_size must be at least 1, got {batch_size}")
     records: list[ImageEvaluation] = []
@@ -214,14 +212,19 @@ def evaluate_predictor(
 
     For yardsticks such as :func:`aegdn_core.baseline.blob_grasp`, which need no crop and no model.
     """
-    chosen = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
-    if not chosen:
-        raise DatasetError("an evaluation needs at least one sample index")
+    chosen = _chosen_indices(dataset, indices)
     records = []
     for index in chosen:
         sample = dataset.load(index)
         records.append(_scored(index, sample, predict(sample), thresholds))
     return EvaluationResult.from_records(records, thresholds)
+
+
+def _chosen_indices(dataset: GraspDataset, indices: Sequence[int] | None) -> list[int]:
+    chosen = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
+    if not chosen:
+        raise DatasetError("an evaluation needs at least one sample index")
+    return chosen
 
 
 def _scored(index: int, sample: GraspSample, grasp: DetectedGrasp, thresholds: Sequence[float]) -> ImageEvaluation:

@@ -97,7 +97,7 @@ _QUIET_LOGGERS = ("grasp_sim_bridge.rendering", "grasp_sim_bridge.world", "grasp
 
 def _default_label_config() -> LabelConfig:
     # Dense labels: with 4 centres and 10 trials a scene (about 9 labels) a correct grasp between the
-    # labelled centres scored as a miss; the same 200 test views went from 73.5 % to 89.5 % with 33 (DATASET.md).
+    # labelled centres scored as a miss; the same 200 test views went from 73.5 % to 95.5 % with 59 (DATASET.md).
     return LabelConfig(centres_per_object=16, max_trials_per_scene=64)
 
 
@@ -658,20 +658,20 @@ def _config_from_args(args: argparse.Namespace) -> GeneratorConfig:
     return config
 
 
-def read_generator_config(out_dir: str | os.PathLike[str]) -> GeneratorConfig:
-    """The config a generated set under ``out_dir`` was made with (its scene count: the ledger's)."""
+def _stored_settings(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
     path = Path(out_dir) / LEDGER_DIR / SETTINGS_NAME
     if not path.is_file():
         raise DatasetError(f"no generated set under {out_dir} (no {LEDGER_DIR}/{SETTINGS_NAME})")
-    return GeneratorConfig.from_settings(json.loads(path.read_text(encoding="utf-8")))
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def read_generator_config(out_dir: str | os.PathLike[str]) -> GeneratorConfig:
+    """The config a generated set under ``out_dir`` was made with (its scene count: the ledger's)."""
+    return GeneratorConfig.from_settings(_stored_settings(out_dir))
 
 
 def _check_settings(config: GeneratorConfig, out_dir: Path) -> None:
-    path = out_dir / LEDGER_DIR / SETTINGS_NAME
-    if not path.is_file():
-        raise DatasetError(f"no generated set under {out_dir} (no {LEDGER_DIR}/{SETTINGS_NAME})")
-    stored = json.loads(path.read_text(encoding="utf-8"))
-    if stored != config.content_settings():
+    if _stored_settings(out_dir) != config.content_settings():
         raise DatasetError(f"the settings given differ from those {out_dir} was generated with")
 
 

@@ -59,6 +59,8 @@ def make_predictors(weights: str | None) -> dict[str, Predict]:
     def network(frame: Frame) -> GraspRectangle:
         height, width = frame.depth_m.shape
         detection = detector.detect(frame.rgb, frame.depth_m, CameraIntrinsics.from_k(frame.K.ravel(), width, height))
+        if not detection.candidates:
+            raise InputError("the network found no grasp candidate")
         return detection.candidates[0].image.rectangle
 
     def blob(frame: Frame) -> GraspRectangle:
@@ -77,8 +79,8 @@ def run_trial(
         frame, _, _ = render_view(world, plan)
         try:
             rectangle = predict(frame)
-        except (AegdnError, IndexError) as err:
-            return {**result, "held": False, "message": f"no grasp: {err or 'no candidate'}"}
+        except AegdnError as err:
+            return {**result, "held": False, "message": f"no grasp: {err}"}
         result["rectangle"] = [rectangle.center_x, rectangle.center_y, rectangle.angle_rad, rectangle.opening_px]
         located = rectangle_grasp_pose(rectangle, frame.depth_m, frame.K, frame.T_base_camera, config.label)
         if located is None:

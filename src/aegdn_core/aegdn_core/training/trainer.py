@@ -43,7 +43,7 @@ from torch.optim.lr_scheduler import LRScheduler, StepLR
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
-from aegdn_core.checkpoint import load_checkpoint, save_checkpoint
+from aegdn_core.checkpoint import LoadedCheckpoint, load_checkpoint, save_checkpoint
 from aegdn_core.datasets import DEFAULT_TEST_FRACTION, DEFAULT_ZOOM_RANGE, GraspDataset
 from aegdn_core.errors import AegdnError, CheckpointError, InputError
 from aegdn_core.evaluation import evaluate, threshold_key
@@ -362,11 +362,7 @@ def _resume(
     weights = output_dir / LAST_CHECKPOINT
     if not weights.is_file():
         raise CheckpointError(f"cannot resume: {weights} does not exist")
-    loaded = load_checkpoint(weights)
-    if loaded.config != config.model_config:
-        raise CheckpointError(
-            f"cannot resume: {weights} holds {loaded.config}, the config asks for {config.model_config}"
-        )
+    loaded = _load_matching(weights, config, f"cannot resume: {weights}")
     state = _load_train_state(output_dir / LAST_TRAIN_STATE)
     if str(state.get("step")) != loaded.metadata.get("step"):
         raise CheckpointError(
@@ -384,12 +380,16 @@ def _resume(
     return progress
 
 
-def _load_initial_weights(weights: Path, model: AEGDN, config: TrainConfig) -> None:
+def _load_matching(weights: Path, config: TrainConfig, refusal: str) -> LoadedCheckpoint:
+    """The checkpoint ``weights``; one of another architecture is refused, the message led by ``refusal``."""
     loaded = load_checkpoint(weights)
     if loaded.config != config.model_config:
-        raise CheckpointError(
-            f"cannot start from {weights}: it holds {loaded.config}, the config asks for {config.model_config}"
-        )
+        raise CheckpointError(f"{refusal} holds {loaded.config}, the config asks for {config.model_config}")
+    return loaded
+
+
+def _load_initial_weights(weights: Path, model: AEGDN, config: TrainConfig) -> None:
+    loaded = _load_matching(weights, config, f"cannot start from {weights}: it")
     model.load_state_dict(loaded.model.state_dict())
     _LOG.info(
         "starting from the weights of %s (its epoch %s, step %s)",
