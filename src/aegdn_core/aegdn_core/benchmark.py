@@ -68,6 +68,7 @@ from aegdn_core.peers import GGCNN, GGCNNConfig, GRConvNet, GRConvNetConfig, bui
 from aegdn_core.pipeline import default_weights_path
 from aegdn_core.postprocess import PostprocessConfig, best_grasp, detect_grasps
 from aegdn_core.preprocess import CropResize, center_crop, prepare_input
+from aegdn_core.symmetry import SymmetrySet, symmetric_forward, symmetries
 from aegdn_core.threads import describe_openmp_wait
 
 __all__ = [
@@ -219,6 +220,8 @@ class StageTimings:
     postprocess_ms: float
     pipeline_eager_fp32_ms: float
     pipeline_best_ms: float
+    pipeline_best_rotations_ms: float
+    pipeline_best_dihedral_ms: float
     preprocess_peak_mib: float
     postprocess_peak_mib: float
 
@@ -642,10 +645,13 @@ def _measure_stages(
     def postprocess_maps() -> object:
         return detect_grasps(*maps, config=postprocess, crop=crop)
 
-    def pipeline(backend: InferenceBackend) -> Callable[[], object]:
+    def pipeline(backend: InferenceBackend, symmetry: SymmetrySet = "none") -> Callable[[], object]:
+        group = symmetries(symmetry)
+
         def run() -> object:
             batch = torch.from_numpy(prepare_input(rgb, depth, crop, network.modality))[None]
-            return detect_grasps(*_maps_numpy(backend(batch)), config=postprocess, crop=crop)
+            maps = symmetric_forward(backend, batch, group)
+            return detect_grasps(*_maps_numpy(maps), config=postprocess, crop=crop)
 
         return run
 
@@ -656,6 +662,8 @@ def _measure_stages(
             "post": postprocess_maps,
             "eager": pipeline(eager),
             "best": pipeline(best),
+            "rotations": pipeline(best, "rotations"),
+            "dihedral": pipeline(best, "dihedral"),
         },
         config.warmup,
         config.repeats,
@@ -675,6 +683,8 @@ def _measure_stages(
         postprocess_ms=statistics.median(times["post"]),
         pipeline_eager_fp32_ms=statistics.median(times["eager"]),
         pipeline_best_ms=statistics.median(times["best"]),
+        pipeline_best_rotations_ms=statistics.median(times["rotations"]),
+        pipeline_best_dihedral_ms=statistics.median(times["dihedral"]),
         preprocess_peak_mib=peaks[0],
         postprocess_peak_mib=peaks[1],
     )
@@ -788,11 +798,16 @@ def format_table(result: BenchmarkResult) -> str:
         )
         lines.append("")
     stages = result.stages
+    rotations_ratio = stages.pipeline_best_rotations_ms / stages.pipeline_best_ms
+    dihedral_ratio = stages.pipeline_best_dihedral_ms / stages.pipeline_best_ms
     lines += [
         f"AE-GDN pipeline: pre-processing {stages.preprocess_ms:.2f} ms (peak {stages.preprocess_peak_mib:.1f} MiB), "
         f"post-processing {stages.postprocess_ms:.2f} ms (peak {stages.postprocess_peak_mib:.1f} MiB), "
         f"whole pipeline {stages.pipeline_eager_fp32_ms:.2f} ms eager fp32 -> {stages.pipeline_best_ms:.2f} ms "
         f"{result.aegdn.best_backend}",
+        f"  averaged over symmetries ({result.aegdn.best_backend}, one batch): "
+        f"rotations {stages.pipeline_best_rotations_ms:.2f} ms = {rotations_ratio:.2f} x, "
+        f"dihedral {stages.pipeline_best_dihedral_ms:.2f} ms = {dihedral_ratio:.2f} x the single pass",
         f"process peak resident memory {result.process_peak_rss_mib:.0f} MiB",
         *result.notes,
     ]

@@ -31,6 +31,7 @@ from aegdn_core.geometry import JACCARD_THRESHOLDS
 from aegdn_core.modality import MODALITIES
 from aegdn_core.pipeline import Detection, DetectorConfig, GraspDetector, default_weights_path
 from aegdn_core.preprocess import DEPTH_CLIP_M
+from aegdn_core.symmetry import DEFAULT_SYMMETRY, SYMMETRY_SETS
 from aegdn_core.training.data import DATASET_KINDS, SPLIT_KINDS, open_dataset, split_indices
 from aegdn_core.training.trainer import PRECISIONS, TrainConfig, resolve_device, train
 from aegdn_core.visualize import render_detection
@@ -191,7 +192,8 @@ def _print_table(result: EvaluationResult) -> None:
 def _evaluate_command(args: argparse.Namespace) -> int:
     weights = args.weights or default_weights_path()
     device = str(resolve_device(args.device))
-    detector = GraspDetector.from_checkpoint(weights, DetectorConfig(crop_size_px=args.crop_size), device=device)
+    config = DetectorConfig(crop_size_px=args.crop_size, symmetry=args.symmetry)
+    detector = GraspDetector.from_checkpoint(weights, config, device=device)
     dataset = open_dataset(args.dataset, args.root, args.depth_map)
     indices = None if args.all else split_indices(dataset, args.split, args.test_fraction, args.split_seed).test
     result = evaluate(detector, dataset, indices, batch_size=args.batch_size, progress=not args.json)
@@ -217,6 +219,7 @@ def _evaluate_command(args: argparse.Namespace) -> int:
                     "dataset": args.dataset,
                     "split": "all" if args.all else args.split,
                     "weights": str(weights),
+                    "symmetry": args.symmetry,
                     **({"baseline": baseline.summary()} if baseline is not None else {}),
                 }
             )
@@ -245,7 +248,17 @@ def _add_evaluate_parser(subparsers: Any) -> None:
         help="also score a depth-only geometric grasp (largest blob's centroid, across its minor axis)",
     )
     parser.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    _add_symmetry_argument(parser)
     parser.set_defaults(handler=_guarded("evaluate", _evaluate_command))
+
+
+def _add_symmetry_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--symmetry",
+        choices=SYMMETRY_SETS,
+        default=DEFAULT_SYMMETRY,
+        help="average the maps of turned (rotations) or turned and mirrored (dihedral) copies, or not (none)",
+    )
 
 
 def _read_depth(path: Path) -> NDArray[np.float32]:
@@ -333,9 +346,8 @@ def _predict_command(args: argparse.Namespace) -> int:
     else:
         # detect() needs a camera; without one, the camera-frame poses are computed but not reported.
         intrinsics = CameraIntrinsics(1.0, 1.0, (width - 1) / 2, (height - 1) / 2, width, height)
-    detector = GraspDetector.from_checkpoint(
-        args.weights, DetectorConfig(crop_size_px=args.crop_size), device=str(resolve_device(args.device))
-    )
+    config = DetectorConfig(crop_size_px=args.crop_size, symmetry=args.symmetry)
+    detector = GraspDetector.from_checkpoint(args.weights, config, device=str(resolve_device(args.device)))
     detection = detector.detect(rgb, depth, intrinsics)
     background = rgb if rgb is not None else _depth_picture(depth)
     picture = render_detection(
@@ -376,6 +388,7 @@ def _add_predict_parser(subparsers: Any) -> None:
     parser.add_argument("--device", default="cpu", help="auto, cpu, cuda or cuda:N")
     parser.add_argument("--out", type=Path, required=True, help="picture with the grasps drawn (PNG)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_symmetry_argument(parser)
     parser.set_defaults(handler=_guarded("predict", _predict_command))
 
 

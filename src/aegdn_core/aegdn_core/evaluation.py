@@ -39,6 +39,7 @@ from aegdn_core.model import ModelConfig
 from aegdn_core.pipeline import DetectorConfig, GraspDetector
 from aegdn_core.postprocess import best_grasp
 from aegdn_core.preprocess import prepare_input
+from aegdn_core.symmetry import symmetric_forward, symmetries
 from aegdn_core.visualize import draw_grasp_rectangles
 
 __all__ = [
@@ -190,7 +191,7 @@ def evaluate(
                 ]
             )
             with torch.inference_mode():
-                outputs = model(torch.from_numpy(inputs).to(device))
+                outputs = symmetric_forward(model, torch.from_numpy(inputs).to(device), symmetries(config.symmetry))
             maps = [o.float().cpu().numpy() for o in outputs]
             for k, (index, sample, crop) in enumerate(zip(batch_indices, samples, crops, strict=True)):
                 grasp = best_grasp(*(m[k, 0] for m in maps), config=config.postprocess, crop=crop)

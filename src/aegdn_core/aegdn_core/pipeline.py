@@ -36,6 +36,7 @@ from aegdn_core.grasp import DetectedGrasp
 from aegdn_core.model import AEGDN, ModelConfig
 from aegdn_core.postprocess import PostprocessConfig, decode_maps, grasps_from_decoded
 from aegdn_core.preprocess import CropResize, center_crop, crop_from_roi, prepare_input
+from aegdn_core.symmetry import DEFAULT_SYMMETRY, SymmetrySet, symmetric_forward, symmetries
 
 __all__ = [
     "CROP_METADATA_KEY",
@@ -60,7 +61,8 @@ class DetectorConfig:
 
     ``crop_size_px`` 0 takes the crop the weights were trained with (see :meth:`GraspDetector.from_checkpoint`),
     or the largest centred square for weights that do not say; ``roi_xywh`` (x, y, width, height), when
-    given, overrides the centred crop with the largest square centred in that region.
+    given, overrides the centred crop with the largest square centred in that region. ``symmetry`` is
+    the set of turned and mirrored copies of each view whose maps are averaged (:mod:`aegdn_core.symmetry`).
     """
 
     crop_size_px: int = 0
@@ -68,8 +70,10 @@ class DetectorConfig:
     roi_xywh: tuple[int, int, int, int] | None = None
     depth_radius_px: int = DEFAULT_DEPTH_RADIUS_PX
     postprocess: PostprocessConfig = field(default_factory=PostprocessConfig)
+    symmetry: SymmetrySet = DEFAULT_SYMMETRY
 
     def __post_init__(self) -> None:
+        symmetries(self.symmetry)  # raises InputError for an unknown set
         if self.crop_size_px < 0:
             raise InputError(f"crop_size_px must be >= 0 (0 = largest square), got {self.crop_size_px}")
         if self.depth_radius_px < 0:
@@ -161,10 +165,11 @@ class GraspDetector:
         return cls(loaded.model, loaded.config, config, device, backend, precision)
 
     def warm_up(self) -> None:
-        """Run the network once on zeros: its first pass is several times slower (kernel selection,
-        allocations), and a live node would skip the camera frames queued behind it."""
+        """Run the network once on zeros, as detection runs it (one copy per symmetry): its first pass is
+        several times slower (kernel selection, allocations; a compiled backend compiles for each batch
+        size), and a live node would skip the camera frames queued behind it."""
         shape = (1, self.model_config.in_channels, self.model_config.input_size, self.model_config.input_size)
-        self.backend(torch.zeros(shape, device=self.device))
+        symmetric_forward(self.backend, torch.zeros(shape, device=self.device), symmetries(self.config.symmetry))
 
     def with_config(self, config: DetectorConfig) -> GraspDetector:
         """The same network, device and backend with other crop and post-processing settings (nothing rebuilt)."""
@@ -175,7 +180,7 @@ class GraspDetector:
     def predict_maps(self, network_input: NDArray[np.float32]) -> tuple[NDArray[np.float32], ...]:
         """The four raw output maps ``[S, S]`` (quality, cos 2θ, sin 2θ, width) of one ``[C, S, S]`` input."""
         batch = torch.from_numpy(np.ascontiguousarray(network_input))[None].to(self.device)
-        outputs = self.backend(batch)
+        outputs = symmetric_forward(self.backend, batch, symmetries(self.config.symmetry))
         return tuple(o[0, 0].float().cpu().numpy() for o in outputs)
 
     def detect(

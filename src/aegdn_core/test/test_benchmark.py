@@ -73,12 +73,14 @@ def test_pipeline_stages_are_measured() -> None:
     assert stages.preprocess_ms > 0
     assert stages.postprocess_ms > 0
     assert stages.pipeline_best_ms > 0
+    assert stages.pipeline_best_rotations_ms > 0
+    assert stages.pipeline_best_dihedral_ms > 0
     assert stages.preprocess_peak_mib > 0
 
 
 def test_table_shows_each_network_and_its_best_backend() -> None:
     table = format_table(_tiny_result())
-    for name in ("AE-GDN", "GG-CNN", "GR-ConvNet", "best:", "eager-fp32", "pre-processing"):
+    for name in ("AE-GDN", "GG-CNN", "GR-ConvNet", "best:", "eager-fp32", "pre-processing", "rotations", "dihedral"):
         assert name in table
 
 

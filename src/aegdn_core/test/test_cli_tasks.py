@@ -21,6 +21,8 @@ from aegdn_core.checkpoint import save_checkpoint
 from aegdn_core.datasets import GraspSample
 from aegdn_core.grasp import GraspRectangle
 from aegdn_core.model import ModelConfig, build_model
+from aegdn_core.pipeline import GraspDetector
+from aegdn_core.symmetry import DEFAULT_SYMMETRY
 from aegdn_core.training.data import write_dataset_card, write_jacquard_view
 
 NETWORK_PX = 24
@@ -99,6 +101,30 @@ def test_evaluate_json_prints_one_object_with_images_and_accuracy_fractions(
     assert with_baseline["accuracy"] == report["accuracy"]
     assert with_baseline["baseline"]["images"] == 2
     assert set(with_baseline["baseline"]["accuracy"]) == {"0.25", "0.30", "0.35"}
+
+
+@pytest.mark.parametrize(("flag", "expected"), [([], DEFAULT_SYMMETRY), (["--symmetry", "none"], "none")])
+def test_evaluate_averages_over_the_chosen_symmetry_and_says_so(
+    synthetic_root: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    flag: list[str],
+    expected: str,
+) -> None:
+    used: list[str] = []
+    real_evaluate = cli_tasks.evaluate
+
+    def spying_evaluate(detector: GraspDetector, *args: object, **kwargs: object) -> object:
+        used.append(detector.config.symmetry)
+        return real_evaluate(detector, *args, **kwargs)
+
+    monkeypatch.setattr(cli_tasks, "evaluate", spying_evaluate)
+    weights = _weights(tmp_path / "w.safetensors")
+    argv = ["evaluate", "--dataset", "synthetic", "--root", str(synthetic_root), "--weights", str(weights), "--json"]
+    assert _run([*argv, *flag]) == 0
+    assert json.loads(capsys.readouterr().out)["symmetry"] == expected
+    assert used == [expected]
 
 
 def test_evaluate_all_scores_every_sample_and_writes_a_grid(

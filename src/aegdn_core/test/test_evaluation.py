@@ -34,6 +34,7 @@ REAL_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "re
 IMAGE_PX = 96  # a 96 px image in a 48 px network: network pixel n sits at image pixel 2n + 0.5
 PEAK_XY = (20, 24)
 TRUTH = GraspRectangle(center_x=40.5, center_y=48.5, angle_rad=0.3, opening_px=40.0, jaw_px=20.0)
+PLAIN = DetectorConfig(symmetry="none")
 
 
 class _MapModel(nn.Module):
@@ -87,8 +88,9 @@ def _one_thread() -> Iterator[None]:
 
 def _detector(angle_rad: float) -> GraspDetector:
     model = _MapModel(angle_rad, TRUTH.opening_px / 2)
-    # A stand-in network is no AE-GDN graph to fuse: run it as it is.
-    return GraspDetector(model, ModelConfig(dense_layers=2, input_size=NETWORK_PX), backend="eager")  # type: ignore[arg-type]
+    # A stand-in network is no AE-GDN graph to fuse: run it as it is. It ignores its input, so turned
+    # copies of the view would average its one peak with three misplaced ones: no symmetry averaging.
+    return GraspDetector(model, ModelConfig(dense_layers=2, input_size=NETWORK_PX), PLAIN, backend="eager")  # type: ignore[arg-type]
 
 
 def test_a_prediction_equal_to_the_truth_scores_one_at_every_threshold() -> None:
@@ -139,7 +141,7 @@ def test_indices_select_the_evaluated_images_and_records_name_them() -> None:
 
 def test_the_detector_config_sets_the_crop() -> None:
     # A 48 px crop at offset (0, 0) of the 96 px image maps network pixel n to image pixel n + x0 = n + 24.
-    config = DetectorConfig(crop_size_px=48)
+    config = DetectorConfig(crop_size_px=48, symmetry="none")
     result = evaluate(_detector(TRUTH.angle_rad), _Samples([(TRUTH,)]), detector_config=config)
     assert result.records[0].prediction.rectangle.center_x == pytest.approx(24 + PEAK_XY[0], abs=1e-6)
 
@@ -281,7 +283,8 @@ def test_training_targets_read_as_predictions_are_correct_on_real_samples(kind: 
     data = GraspTrainingData(dataset, list(range(len(dataset))), "rgbd", 300)
     # SPEC's 2 px blur: the default 8 px one is tuned for a network's maps and may merge two
     # neighbouring target rectangles of these large real objects into one peak between them.
-    spec_blur = DetectorConfig(postprocess=PostprocessConfig(quality_sigma_px=2.0))
+    # The oracle answers the image, not a turned copy of it: no symmetry averaging.
+    spec_blur = DetectorConfig(symmetry="none", postprocess=PostprocessConfig(quality_sigma_px=2.0))
     detector = GraspDetector(_Oracle(data), ModelConfig(), spec_blur, backend="eager")
     result = evaluate(detector, dataset, batch_size=2)
     assert result.images == len(dataset)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -41,7 +42,9 @@ class _PeakModel(nn.Module):
 
 
 def _detector(model: nn.Module, config: DetectorConfig | None = None) -> GraspDetector:
-    # A stand-in network is no AE-GDN graph to fuse: run it as it is.
+    # A stand-in network is no AE-GDN graph to fuse: run it as it is. It ignores its input, so it
+    # is run without symmetry averaging (which would add three turned copies of its one peak).
+    config = dataclasses.replace(config or DetectorConfig(), symmetry="none")
     return GraspDetector(model, ModelConfig(modality="rgbd", input_size=INPUT_SIZE), config, backend="eager")  # type: ignore[arg-type]
 
 

@@ -29,6 +29,7 @@ from aegdn_core.errors import InputError
 from aegdn_core.model import INPUT_SIZE_MULTIPLE_PX, ModelConfig
 from aegdn_core.pipeline import DetectorConfig, default_weights_path
 from aegdn_core.postprocess import PostprocessConfig
+from aegdn_core.symmetry import SYMMETRY_SETS
 from aegdn_ros.param_values import (
     ParameterError,
     read_choice,
@@ -157,6 +158,15 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
         "Grasps need a quality above this. Negative values accept every peak (for untrained test weights).",
         float_range=(_LOWEST_QUALITY_THRESHOLD, 1.0),
     ),
+    ParameterSpec(
+        "symmetry",
+        DetectorConfig().symmetry,
+        "Average the network over turned (rotations: 4 passes) or turned and mirrored (dihedral: 8) copies "
+        "of each view, or not (none: 1 pass). Averaging steadies the grasp angle at the cost of the passes. "
+        "Fixed at start-up: it sets the batch the network is warmed up (and compiled) for.",
+        read_only=True,
+        constraints=" or ".join(SYMMETRY_SETS),
+    ),
     ParameterSpec("max_grasps", 5, "At most this many grasps per frame, best first.", integer_range=(1, 100, 1)),
     ParameterSpec(
         "min_peak_distance",
@@ -260,6 +270,7 @@ class DetectorNodeConfig:
     crop_offset_xy: tuple[int, int]
     roi_xywh: tuple[int, int, int, int] | None
     depth_radius_px: int
+    symmetry: str
     quality_threshold: float
     max_grasps: int
     min_peak_distance_px: int
@@ -299,6 +310,7 @@ class DetectorNodeConfig:
             crop_offset_xy=self.crop_offset_xy,
             roi_xywh=self.roi_xywh,
             depth_radius_px=self.depth_radius_px,
+            symmetry=self.symmetry,  # type: ignore[arg-type]  # read_choice keeps it to SYMMETRY_SETS
             postprocess=PostprocessConfig(
                 quality_threshold=self.quality_threshold,
                 max_grasps=self.max_grasps,
@@ -399,6 +411,7 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         crop_offset_xy=(offset_x, offset_y),
         roi_xywh=_roi(values),
         depth_radius_px=_integer(values, "depth_radius"),
+        symmetry=read_choice(values, "symmetry", SYMMETRY_SETS),
         quality_threshold=_number(values, "quality_threshold"),
         max_grasps=_integer(values, "max_grasps"),
         min_peak_distance_px=_integer(values, "min_peak_distance"),

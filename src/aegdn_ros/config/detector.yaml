@@ -10,6 +10,7 @@
     backend: "compiled"         # eager, folded, fused (exact) or compiled (exact, fastest, default; ~10 s compile at start-up)
     precision: "fp32"           # fp32, or bf16 on CPUs with AMX / AVX512-BF16
     input_size: 0               # px, multiple of 12; 0 = the checkpoint's
+    symmetry: "rotations"       # none | rotations (4 passes, default) | dihedral (8): maps averaged over turned copies
     # Where to look and which grasps to keep
     crop_size: 0                # px square centre crop; 0 = the largest that fits
     crop_offset: [0, 0]         # px [dx, dy]

@@ -19,6 +19,7 @@ from aegdn_core.checkpoint import save_checkpoint
 from aegdn_core.errors import InputError
 from aegdn_core.model import ModelConfig, build_model
 from aegdn_core.pipeline import default_weights_path
+from aegdn_core.symmetry import DEFAULT_SYMMETRY
 from aegdn_ros import detector_params
 from aegdn_ros.detector import DetectorNode
 from aegdn_ros.detector_params import (
@@ -61,6 +62,7 @@ def test_the_config_hands_its_detection_settings_to_the_core() -> None:
         crop_offset=[5, -3],
         roi=[10, 20, 300, 200],
         depth_radius=3,
+        symmetry="dihedral",
         quality_threshold=-1.0,
         max_grasps=7,
         min_peak_distance=4,
@@ -68,6 +70,8 @@ def test_the_config_hands_its_detection_settings_to_the_core() -> None:
     assert (detector_config.crop_size_px, detector_config.crop_offset_xy) == (200, (5, -3))
     assert detector_config.roi_xywh == (10, 20, 300, 200)
     assert detector_config.depth_radius_px == 3
+    assert detector_config.symmetry == "dihedral"
+    assert _config().detector_config().symmetry == DEFAULT_SYMMETRY
     post = detector_config.postprocess
     assert (post.quality_threshold, post.max_grasps, post.min_peak_distance_px) == (-1.0, 7, 4)
 
@@ -93,7 +97,8 @@ def test_every_parameter_is_described_and_every_number_has_a_range() -> None:
 
 def test_the_start_up_only_parameters_are_read_only() -> None:
     read_only = {spec.name for spec in PARAMETER_SPECS if spec.read_only}
-    assert {"weights", "modality", "device", "input_size", "qos_depth", "qos_reliability", "eye_in_hand"} <= read_only
+    start_up_only = {"weights", "modality", "device", "input_size", "symmetry", "qos_depth", "qos_reliability"}
+    assert start_up_only | {"eye_in_hand"} <= read_only
     assert "quality_threshold" not in read_only
 
 
@@ -123,6 +128,7 @@ def test_the_yaml_file_lists_every_parameter_with_its_default() -> None:
         ({"base_frame": ""}, "parameter 'base_frame' must not be empty"),
         ({"weights": 3}, "parameter 'weights' must be a string"),
         ({"qos_reliability": "sometimes"}, "parameter 'qos_reliability' must be one of"),
+        ({"symmetry": "mirrors"}, "parameter 'symmetry' must be one of"),
         ({"eye_in_hand": "yes"}, "parameter 'eye_in_hand' must be true or false"),
     ],
 )

@@ -32,7 +32,8 @@ from aegdn_core.camera import CameraIntrinsics
 from aegdn_core.datasets import DEFAULT_TEST_FRACTION
 from aegdn_core.errors import AegdnError, DatasetError, InputError
 from aegdn_core.grasp import GraspRectangle
-from aegdn_core.pipeline import GraspDetector, default_weights_path
+from aegdn_core.pipeline import DetectorConfig, GraspDetector, default_weights_path
+from aegdn_core.symmetry import DEFAULT_SYMMETRY, SYMMETRY_SETS, SymmetrySet
 from aegdn_core.training.data import open_dataset, split_indices
 from aegdn_ros.pick_planning import PickConfig, commanded_opening_m
 from grasp_sim_bridge.dataset_gen import GeneratorConfig, plan_scene, read_generator_config, read_ledger, render_view
@@ -51,10 +52,10 @@ Predict = Callable[[Frame], GraspRectangle]
 _worker_predictors: dict[str, Predict] = {}
 
 
-def make_predictors(weights: str | None) -> dict[str, Predict]:
+def make_predictors(weights: str | None, symmetry: SymmetrySet = DEFAULT_SYMMETRY) -> dict[str, Predict]:
     """The network (fused fp32, one thread: workers run side by side) and the blob baseline."""
     torch.set_num_threads(1)
-    detector = GraspDetector.from_checkpoint(weights)
+    detector = GraspDetector.from_checkpoint(weights, DetectorConfig(symmetry=symmetry))
 
     def network(frame: Frame) -> GraspRectangle:
         height, width = frame.depth_m.shape
@@ -93,9 +94,9 @@ def run_trial(
     return {**result, "held": bool(outcome.success), "message": outcome.message}
 
 
-def _init_worker(weights: str | None) -> None:
+def _init_worker(weights: str | None, symmetry: SymmetrySet) -> None:
     logging.getLogger("grasp_sim_bridge").setLevel(logging.WARNING)
-    _worker_predictors.update(make_predictors(weights))
+    _worker_predictors.update(make_predictors(weights, symmetry))
 
 
 def _run_job(job: tuple[GeneratorConfig, dict[str, Any], str]) -> dict[str, Any]:
@@ -142,9 +143,10 @@ def evaluate_in_physics(
     workers: int = 1,
     progress: bool = True,
     views: Collection[str] | None = None,
+    symmetry: SymmetrySet = DEFAULT_SYMMETRY,
 ) -> dict[str, Any]:
     """The first ``scenes`` written scenes of the set under ``root`` (of ``views``, sample ids, if given),
-    each predictor's grasp executed once."""
+    each predictor's grasp executed once; the network averaged over ``symmetry``."""
     unknown = sorted(set(predictors) - set(PREDICTORS))
     if unknown or not predictors:
         raise InputError(f"predictors must be among {PREDICTORS}, got {list(predictors)}")
@@ -162,13 +164,13 @@ def evaluate_in_physics(
     bar = tqdm(total=len(jobs), desc="physics trials", unit="trial", disable=not progress)
     results: list[dict[str, Any]] = []
     if workers == 1:
-        _init_worker(weights)
+        _init_worker(weights, symmetry)
         for job in jobs:
             results.append(_run_job(job))
             bar.update()
     else:
         context = multiprocessing.get_context("spawn")
-        with context.Pool(workers, initializer=_init_worker, initargs=(weights,)) as pool:
+        with context.Pool(workers, initializer=_init_worker, initargs=(weights, symmetry)) as pool:
             for result in pool.imap(_run_job, jobs):
                 results.append(result)
                 bar.update()
@@ -176,6 +178,7 @@ def evaluate_in_physics(
     return {
         "root": str(root),
         "weights": str(weights or default_weights_path()),
+        "symmetry": symmetry,
         "scenes": len(entries),
         "summary": compare(results, predictors),
         "results": results,
@@ -203,6 +206,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--predictors", nargs="+", choices=PREDICTORS, default=list(PREDICTORS))
     parser.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
+    parser.add_argument(
+        "--symmetry", choices=SYMMETRY_SETS, default=DEFAULT_SYMMETRY, help="the network's test-time averaging"
+    )
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
     parser.add_argument("--out", type=Path, default=None, help="write every trial's result as JSON here")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -216,7 +222,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         views = validation_views(args.root) if args.views == "validation" else None
         report = evaluate_in_physics(
-            args.root, args.scenes, args.predictors, args.weights, args.workers, not args.no_progress, views
+            args.root,
+            args.scenes,
+            args.predictors,
+            args.weights,
+            args.workers,
+            not args.no_progress,
+            views,
+            args.symmetry,
         )
     except AegdnError as err:
         _LOG.error("%s", err)
