@@ -7,8 +7,8 @@ depth and camera info from this process (the core benchmark's synthetic tabletop
 (taken when it is published), both on this machine's clock; where the middleware gives no reception time,
 the time the callback runs minus the time of publishing.
 
-1. **Forward**: the model forward of the same weights, backend and precision, timed in this process
-   before the detector starts (median of ``--forward-repeats``, the threads the detector uses).
+1. **Forward**: the model forward of the same weights, backend, precision and symmetry averaging, timed
+   in this process before the detector starts (median of ``--forward-repeats``, the threads the detector uses).
 2. **Paced**: after a few warm-up frame sets, one every ``--paced-period`` seconds, so the detector is
    idle when each arrives: median and 95th percentile latency, and the median's ratio to the forward
    time; the detector's own timings (its ``/diagnostics``) split the figure into its parts.
@@ -49,8 +49,9 @@ from std_msgs.msg import Header
 from aegdn_core.backends import BACKENDS, PRECISIONS
 from aegdn_core.benchmark import process_memory_mib, synthetic_scene
 from aegdn_core.errors import AegdnError
-from aegdn_core.pipeline import GraspDetector, default_weights_path
+from aegdn_core.pipeline import DetectorConfig, GraspDetector, default_weights_path
 from aegdn_core.preprocess import prepare_input
+from aegdn_core.symmetry import SYMMETRY_SETS
 from aegdn_ros.bag_io import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, GRASP_POSE_TOPIC
 from aegdn_ros.conversions import array_to_image, ns_to_time, time_to_ns
 from aegdn_ros.detector import DIAGNOSTICS_TOPIC
@@ -88,6 +89,8 @@ class LatencyConfig:
     weights: str | None = None
     backend: str = str(default_values()["backend"])
     precision: str = str(default_values()["precision"])
+    symmetry: str = str(default_values()["symmetry"])
+    """Copies of each view the network averages over, in the detector and in the forward timing alike."""
     threads: int = 2
     forward_repeats: int = 30
     paced_frames: int = 40
@@ -102,6 +105,8 @@ class LatencyConfig:
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS or self.precision not in PRECISIONS:
             raise ValueError(f"unknown backend {self.backend}-{self.precision}: {BACKENDS} x {PRECISIONS}")
+        if self.symmetry not in SYMMETRY_SETS:
+            raise ValueError(f"unknown symmetry {self.symmetry!r}: one of {SYMMETRY_SETS}")
         for name in ("threads", "forward_repeats", "paced_frames"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -130,6 +135,7 @@ class LatencyResult:
     weights: str
     backend: str
     precision: str
+    symmetry: str
     input_size: int
     image_size: tuple[int, int]
     threads: int
@@ -158,10 +164,14 @@ def _stats(latencies_s: Sequence[float]) -> LatencyStats:
 
 
 def _forward_ms(config: LatencyConfig, rgb: np.ndarray, depth_m: np.ndarray) -> tuple[float, int]:
-    """Median forward time (ms) of the detector's network at batch 1, and its input side."""
+    """Median forward time (ms) of the detector's network as the detector runs it (one copy per symmetry), and
+    its input side."""
     torch.set_num_threads(config.threads)
     detector = GraspDetector.from_checkpoint(
-        config.weights, backend=config.backend, precision=config.precision  # type: ignore[arg-type]
+        config.weights,
+        DetectorConfig(symmetry=config.symmetry),  # type: ignore[arg-type]  # checked in LatencyConfig
+        backend=config.backend,  # type: ignore[arg-type]
+        precision=config.precision,  # type: ignore[arg-type]
     )
     detector.warm_up()
     height, width = depth_m.shape
@@ -271,6 +281,7 @@ def _detector_command(config: LatencyConfig) -> list[str]:
         "weights": weights,
         "backend": config.backend,
         "precision": config.precision,
+        "symmetry": config.symmetry,
         "eye_in_hand": "false",
         "quality_threshold": repr(ACCEPT_EVERY_PEAK),
     }
@@ -344,6 +355,7 @@ def run_latency_benchmark(config: LatencyConfig, log_path: Path | None = None) -
             weights=config.weights or str(default_weights_path()),
             backend=config.backend,
             precision=config.precision,
+            symmetry=config.symmetry,
             input_size=input_size,
             image_size=(int(scenes[0][1].shape[1]), int(scenes[0][1].shape[0])),
             threads=config.threads,
@@ -384,7 +396,7 @@ def format_report(result: LatencyResult) -> str:
         [
             f"detector end to end: {w}x{h} rgb8 + 32FC1 published here -> /grasp_pose received here",
             f"weights {result.weights} ({result.input_size} px input), backend {result.backend}-{result.precision}, "
-            f"{result.threads} threads",
+            f"symmetry {result.symmetry}, {result.threads} threads",
             f"model forward (same network, this process): {result.forward_ms:.1f} ms median",
             line("paced (detector idle)", result.paced, result.paced_sent),
             f"{'':<22} median / forward = {result.paced_ratio_to_forward:.2f}",
@@ -406,6 +418,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
     parser.add_argument("--backend", choices=BACKENDS, default=defaults.backend)
     parser.add_argument("--precision", choices=PRECISIONS, default=defaults.precision)
+    parser.add_argument(
+        "--symmetry", choices=SYMMETRY_SETS, default=defaults.symmetry, help="the detector's symmetry averaging"
+    )
     parser.add_argument("--threads", type=int, default=defaults.threads, help="torch threads for the forward timing")
     parser.add_argument("--forward-repeats", type=int, default=defaults.forward_repeats)
     parser.add_argument("--paced-frames", type=int, default=defaults.paced_frames)
@@ -428,6 +443,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             weights=args.weights,
             backend=args.backend,
             precision=args.precision,
+            symmetry=args.symmetry,
             threads=args.threads,
             forward_repeats=args.forward_repeats,
             paced_frames=args.paced_frames,

@@ -116,6 +116,16 @@ def test_extra_detector_parameters_follow_the_benchmarks_own_so_they_win() -> No
         LatencyConfig(detector_params=("qos_depth=1",))
 
 
+def test_the_detector_averages_over_the_symmetries_the_forward_was_timed_with() -> None:
+    from aegdn_ros.latency_benchmark import _detector_command
+
+    for symmetry in ("none", "dihedral"):
+        params = [item for item in _detector_command(LatencyConfig(symmetry=symmetry)) if item.startswith("symmetry")]
+        assert params == [f"symmetry:={symmetry}"]
+    with pytest.raises(ValueError, match="unknown symmetry"):
+        LatencyConfig(symmetry="mirrors")
+
+
 def test_missing_weights_exit_with_one_line_before_any_detector_starts(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

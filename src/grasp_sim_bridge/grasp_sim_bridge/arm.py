@@ -200,9 +200,7 @@ class PandaArm:
         travel_s = float(np.max(np.abs(q_goal - q_start))) / self._config.arm_joint_speed_rad_s
         steps_budget = self._steps(timeout_s)
         ramp_steps = min(max(1, self._steps(travel_s)), steps_budget)
-        for step in range(1, ramp_steps + 1):
-            self._command_arm(q_start + (q_goal - q_start) * step / ramp_steps)
-            self._step(1)
+        self._ramp_arm(q_start, q_goal, ramp_steps)
         self._settle_arm(q_goal, steps_budget - ramp_steps)
         return self._result(target, "move_hand_to")
 
@@ -242,12 +240,15 @@ class PandaArm:
             plan.append(seed)
         steps_budget = self._steps(timeout_s)
         steps_per_waypoint = max(1, self._steps(distance_m / count / self._config.cartesian_speed_m_s))
+        previous = self.arm_positions()
         for q in plan:
             if steps_budget <= 0:
                 break
-            self._command_arm(q)
+            # Ramped, not stepped: a target that jumps a waypoint at a time jerks the hand at every jump,
+            # enough to shake a held object loose during the lift.
             taken = min(steps_per_waypoint, steps_budget)
-            self._step(taken)
+            self._ramp_arm(previous, q, taken)
+            previous = q
             steps_budget -= taken
         self._settle_arm(plan[-1], steps_budget)
         return self._result(target, "move_hand_linear")
@@ -325,6 +326,12 @@ class PandaArm:
                 force=self._config.gripper_force_n,
                 maxVelocity=self._config.gripper_speed_m_s,
             )
+
+    def _ramp_arm(self, q_from: NDArray[np.float64], q_to: NDArray[np.float64], steps: int) -> None:
+        """Move the joint targets from ``q_from`` to ``q_to`` in equal parts, one physics step each."""
+        for step in range(1, steps + 1):
+            self._command_arm(q_from + (q_to - q_from) * step / steps)
+            self._step(1)
 
     def _settle_arm(self, q_goal: NDArray[np.float64], max_steps: int) -> None:
         for _ in range(max(0, max_steps)):

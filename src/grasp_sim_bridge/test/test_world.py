@@ -223,6 +223,32 @@ def test_straight_line_move_keeps_the_hand_on_the_line(world: SimWorld) -> None:
     assert off_line_m.max() < 0.01
 
 
+def test_a_straight_line_lift_moves_the_hand_at_an_even_speed(world: SimWorld) -> None:
+    """The hand glides at the commanded speed instead of lurching from waypoint to waypoint.
+
+    Joint targets that jumped a 1 cm waypoint at a time moved the hand at up to 5x the commanded speed
+    between pauses, enough to shake a held object loose during the lift (weights/README.md).
+    """
+    world.reset(seed=1)
+    client = world.client
+    path: list[np.ndarray] = []
+
+    def recording_step(steps: int) -> None:
+        for _ in range(steps):
+            client.stepSimulation()
+            path.append(arm.hand_pose()[:3, 3])
+
+    arm = PandaArm(client, world.robot_id, world.config, recording_step)
+    target = arm.hand_pose()
+    target[2, 3] += 0.15
+    assert arm.move_hand_linear(target, timeout_s=6.0).reached
+    speeds = np.linalg.norm(np.diff(np.array(path), axis=0), axis=1) / world.config.time_step_s
+    commanded = world.config.cartesian_speed_m_s
+    middle = speeds[len(speeds) // 5 : 4 * len(speeds) // 5]
+    assert speeds.max() < 1.2 * commanded
+    assert np.all(np.abs(middle - commanded) < 0.2 * commanded)
+
+
 def test_fingers_open_symmetrically_along_the_hand_y_axis(world: SimWorld) -> None:
     world.reset(seed=1)
     result = world.set_gripper_opening(0.05)
