@@ -201,7 +201,8 @@ def test_free_move_reaches_a_nearby_pose(world: SimWorld) -> None:
     assert pose_errors(world.hand_pose(), target)[0] < world.config.position_tolerance_m
 
 
-def test_straight_line_move_keeps_the_hand_on_the_line(world: SimWorld) -> None:
+def _arm_recording_hand_path(world: SimWorld) -> tuple[PandaArm, list[np.ndarray]]:
+    """An arm on a fresh scene whose every physics step appends the hand origin to the returned list."""
     world.reset(seed=1)
     client = world.client
     path: list[np.ndarray] = []
@@ -212,6 +213,11 @@ def test_straight_line_move_keeps_the_hand_on_the_line(world: SimWorld) -> None:
             path.append(arm.hand_pose()[:3, 3])
 
     arm = PandaArm(client, world.robot_id, world.config, recording_step)
+    return arm, path
+
+
+def test_straight_line_move_keeps_the_hand_on_the_line(world: SimWorld) -> None:
+    arm, path = _arm_recording_hand_path(world)
     start = arm.hand_pose()
     target = start.copy()
     target[:3, 3] += (0.08, -0.05, -0.25)
@@ -229,16 +235,7 @@ def test_a_straight_line_lift_moves_the_hand_at_an_even_speed(world: SimWorld) -
     Joint targets that jumped a 1 cm waypoint at a time moved the hand at up to 5x the commanded speed
     between pauses, enough to shake a held object loose during the lift (weights/README.md).
     """
-    world.reset(seed=1)
-    client = world.client
-    path: list[np.ndarray] = []
-
-    def recording_step(steps: int) -> None:
-        for _ in range(steps):
-            client.stepSimulation()
-            path.append(arm.hand_pose()[:3, 3])
-
-    arm = PandaArm(client, world.robot_id, world.config, recording_step)
+    arm, path = _arm_recording_hand_path(world)
     target = arm.hand_pose()
     target[2, 3] += 0.15
     assert arm.move_hand_linear(target, timeout_s=6.0).reached
