@@ -666,7 +666,8 @@ def _stored_settings(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def read_generator_config(out_dir: str | os.PathLike[str]) -> GeneratorConfig:
-    """The config a generated set under ``out_dir`` was made with (its scene count: the ledger's)."""
+    """The config a generated set under ``out_dir`` was made with; its ``scenes`` is 1, since the ledger, not
+    the config, says which scenes were written."""
     return GeneratorConfig.from_settings(_stored_settings(out_dir))
 
 
