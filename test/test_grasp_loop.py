@@ -68,12 +68,10 @@ def _is_running(pid: int) -> bool:
 
 @pytest.mark.slow
 def test_two_trials_detect_grasps_move_the_arm_and_report_outcomes(random_weights: Path, tmp_path: Path) -> None:
-    started = time.monotonic()
     result = subprocess.run(
         _trials_command(random_weights, tmp_path, 2),
         capture_output=True, text=True, timeout=TRIALS_TIMEOUT_S, check=False,
     )  # fmt: skip
-    wall_s = time.monotonic() - started
     assert result.returncode == 0, result.stdout + result.stderr
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["trials"] == 2
@@ -91,7 +89,6 @@ def test_two_trials_detect_grasps_move_the_arm_and_report_outcomes(random_weight
     pids = _started_pids(result.stderr)
     assert len(pids) == 3
     assert not [pid for pid in pids if _is_running(pid)], "a node outlived the run"
-    assert wall_s < TRIALS_TIMEOUT_S
 
 
 @pytest.mark.slow

@@ -19,6 +19,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/GetGraspOutcome.srv"
   "srv/ExecuteGrasp.srv"
   "srv/PickObjects.srv"
+  "srv/GetSceneObjects.srv"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs
 )
 

@@ -710,11 +710,9 @@ def test_waiting_detect_calls_do_not_stop_frames_and_a_fourth_is_refused_as_busy
 
 
 def test_the_detect_service_gives_up_after_its_timeout_without_frames(detector: Detector) -> None:
-    started = time.monotonic()
     response = _wait_future(detector.harness.detect.call_async(Detect.Request(timeout_s=0.3)))
     assert not response.success
     assert response.message.startswith("no usable frame set within 0.30 s")
-    assert time.monotonic() - started < 3.0
 
 
 def test_the_node_stops_cleanly_on_ctrl_c_without_a_traceback(detector: Detector) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 
 from aegdn_ros.processes import stop_process
 
@@ -31,10 +30,10 @@ def test_a_child_that_handles_ctrl_c_exits_with_its_own_status() -> None:
 
 
 def test_a_child_that_ignores_ctrl_c_is_killed_after_the_timeout() -> None:
-    process = _child("signal.SIG_IGN")
-    started = time.monotonic()
-    assert stop_process(process, timeout_s=0.5) == -signal.SIGKILL
-    assert time.monotonic() - started >= 0.5
+    process = _child("lambda *_: print('interrupted, carrying on', flush=True)")
+    assert stop_process(process, timeout_s=2.0) == -signal.SIGKILL
+    assert process.stdout is not None
+    assert process.stdout.read().strip() == "interrupted, carrying on", "the kill came without a Ctrl-C first"
 
 
 def test_a_child_that_already_ended_keeps_its_status() -> None:

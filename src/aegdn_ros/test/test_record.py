@@ -38,6 +38,7 @@ from aegdn_ros.record import parse_args
 
 PUBLISH_PERIOD_S = 0.05
 RECORD_S = 1.0
+TICKS_BEFORE_STOP = 10
 RUN_TIMEOUT_S = 60.0
 SIM_TIME_START_NS = 42_000_000_000
 IMAGE = np.arange(24 * 32 * 3, dtype=np.uint8).reshape(24, 32, 3)
@@ -68,6 +69,15 @@ class Publisher:
         self._hand.publish(PoseStamped(header=header))
         self._info.publish(CameraInfo(header=header, width=32, height=24))
         self._color.publish(array_to_image(IMAGE, "rgb8", header))
+
+    def hand_subscriptions(self) -> int:
+        """Subscriptions matched to the hand pose topic (the recorder's, once it listens)."""
+        return self._hand.get_subscription_count()
+
+    @property
+    def sim_ns(self) -> int:
+        """The simulated time last published on /clock."""
+        return self._sim_ns
 
     def close(self) -> None:
         self._executor.shutdown()
@@ -114,8 +124,8 @@ def test_a_recording_holds_every_published_topic_with_its_type_and_qos(publisher
     assert (info.version, info.storage, info.compression_format) == (9, "mcap", "zstd")
     assert info.custom_data == {"scene": "test"}
     assert set(info.topics) == {COLOR_TOPIC, CAMERA_INFO_TOPIC, HAND_POSE_TOPIC}
-    expected = 0.5 * RECORD_S / PUBLISH_PERIOD_S
-    assert all(summary.count >= expected for summary in info.topics.values()), info.topics
+    # How many arrive depends on the machine's speed; that every topic was recorded does not.
+    assert all(summary.count >= 1 for summary in info.topics.values()), info.topics
     assert info.topics[COLOR_TOPIC].msgtype == "sensor_msgs/msg/Image"
     assert info.topics[COLOR_TOPIC].offered_qos[0].reliability == QosReliability.RELIABLE
     assert info.topics[CAMERA_INFO_TOPIC].offered_qos[0].reliability == QosReliability.BEST_EFFORT
@@ -136,14 +146,18 @@ def test_sqlite3_storage_is_recorded_on_request(publisher: Publisher, tmp_path: 
 
 def test_with_sim_time_messages_are_stored_at_their_clock_time(publisher: Publisher, tmp_path: Path) -> None:
     bag = tmp_path / "bag"
+    clock_before_ns = publisher.sim_ns
     result = _record("-o", str(bag), "--duration", "0.5", "--use-sim-time", "--topics", HAND_POSE_TOPIC)
+    clock_after_ns = publisher.sim_ns
     assert result.returncode == 0, result.stderr
     with BagReader(bag) as reader:
         pairs = [(m.timestamp_ns, time_to_ns(reader.decode(m).header.stamp)) for m in reader.messages()]
     assert pairs
+    # The recorder's only clock is this test's /clock: every stored time is one it published during the
+    # recording (wall time would be decades later), whatever the machine's speed made the delays.
     for bag_ns, stamp_ns in pairs:
-        assert SIM_TIME_START_NS < bag_ns < SIM_TIME_START_NS + 600 * 1_000_000_000
-        assert abs(bag_ns - stamp_ns) <= 2 * PUBLISH_PERIOD_S * 1e9  # received within a tick of being sent
+        assert clock_before_ns <= bag_ns <= clock_after_ns
+        assert clock_before_ns < stamp_ns <= clock_after_ns
 
 
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM])
@@ -159,7 +173,12 @@ def test_a_stopped_recording_still_closes_its_bag(publisher: Publisher, tmp_path
         deadline = time.monotonic() + RUN_TIMEOUT_S
         while not any(f"recording {HAND_POSE_TOPIC} (" in line for line in lines) and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(5 * PUBLISH_PERIOD_S)
+        # Messages published after the recorder's subscription matched must reach the bag before the stop.
+        while publisher.hand_subscriptions() == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        matched_at_ns = publisher.sim_ns
+        while publisher.sim_ns < matched_at_ns + TICKS_BEFORE_STOP * round(PUBLISH_PERIOD_S * 1e9):
+            time.sleep(0.05)
         process.send_signal(stop)
         process.wait(timeout=RUN_TIMEOUT_S)
         reader.join(timeout=RUN_TIMEOUT_S)

@@ -31,7 +31,8 @@ from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.world import observation_hand_pose
 
 FRAME_RATE_HZ = 4.0
-LISTEN_S = 3.0
+FRAMES_TO_COLLECT = 6
+CLOCK_MESSAGES_TO_COLLECT = 12
 START_TIMEOUT_S = 60.0
 CALL_TIMEOUT_S = 60.0
 OBSERVATION = observation_hand_pose(SimConfig())
@@ -131,12 +132,19 @@ def move(recorder: Recorder, T: np.ndarray, straight: bool = False, frame_id: st
     return recorder.call(MoveHand, "/move_hand", request)
 
 
-def test_frames_arrive_on_every_topic_at_the_set_rate_with_matching_stamps(recorder: Recorder) -> None:
+def _wait_for(recorder: Recorder, key: str, count: int) -> dict[str, list[int]]:
+    """The recorder's stamps once ``count`` messages of ``key`` arrived (a generous wait, no timing asserted)."""
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while len(recorder.snapshot().get(key, [])) < count:
+        assert time.monotonic() < deadline, f"fewer than {count} {key} messages within {START_TIMEOUT_S:.0f} s"
+        time.sleep(0.05)
+    return recorder.snapshot()
+
+
+def test_frames_arrive_on_every_topic_with_matching_stamps(recorder: Recorder) -> None:
     recorder.clear()
-    time.sleep(LISTEN_S)
-    stamps = recorder.snapshot()
+    stamps = _wait_for(recorder, "color", FRAMES_TO_COLLECT)
     colour = stamps["color"]
-    assert FRAME_RATE_HZ * LISTEN_S * 0.5 <= len(colour) <= FRAME_RATE_HZ * LISTEN_S * 1.5
     assert colour == sorted(set(colour)), "every frame has its own, later stamp"
     for key in ("depth", "info", "hand"):
         assert set(colour[:-1]) <= set(stamps[key]), f"{key} misses stamps of colour frames"
@@ -157,9 +165,7 @@ def test_images_are_rgb8_and_32fc1_metres_with_matching_camera_info(recorder: Re
 
 def test_the_clock_runs_forward_with_simulated_time(recorder: Recorder) -> None:
     recorder.clear()
-    time.sleep(1.0)
-    clock = recorder.snapshot()["clock"]
-    assert len(clock) > 10
+    clock = _wait_for(recorder, "clock", CLOCK_MESSAGES_TO_COLLECT)["clock"]
     assert clock == sorted(clock)
     assert clock[-1] > clock[0]
 
