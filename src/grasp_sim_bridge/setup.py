@@ -22,6 +22,7 @@ setup(
         "console_scripts": [
             f"bridge = {PACKAGE}.bridge:main",
             f"trials = {PACKAGE}.trials:main",
+            f"benchmark = {PACKAGE}.benchmark:main",
             f"dataset_gen = {PACKAGE}.dataset_gen:main",
             f"physics_eval = {PACKAGE}.physics_eval:main",
             f"make_sample_bags = {PACKAGE}.make_sample_bags:main",

@@ -44,21 +44,40 @@ heads        four conv 2x2 (32 -> 1), linear            1 x 300
 That is 1,900,900 parameters for RGB-D (the paper's "1.9 M"). The paper's dropout before the
 heads is the identity at inference and is left out. The paddings make the output the input's
 size for any side divisible by 4 (224 in the paper, 300 here).
+
+**Published weights.** :func:`load_grconvnet_peer` reads the peer's own Cornell RGB-D weights (16
+base channels, :data:`GRCONVNET_PEER_CONFIG`), converted to safetensors, into this module. The peer
+names its layers ``conv1``..``conv6``, ``bn1``..``bn5``, ``res1``..``res5`` (each ``conv1``, ``bn1``,
+``conv2``, ``bn2``) and ``pos_output``, ``cos_output``, ``sin_output``, ``width_output``; the layers
+are the ones above (its ``conv4``..``conv6`` are our three transposed convolutions, with the same
+paddings), so only the names differ: :func:`grconvnet_peer_module_names` is the one translation.
+:func:`load_ggcnn_weights` reads a state dict of our own :class:`GGCNN`. Neither ever unpickles.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
+from safetensors import SafetensorError
+from safetensors.torch import load_file
 from torch import Tensor, nn
+
+from aegdn_core.errors import CheckpointError
 
 __all__ = [
     "GGCNN",
+    "GRCONVNET_PEER_CONFIG",
     "GGCNNConfig",
     "GRConvNet",
     "GRConvNetConfig",
     "build_ggcnn",
     "build_grconvnet",
+    "grconvnet_peer_module_names",
+    "load_ggcnn_weights",
+    "load_grconvnet_peer",
 ]
 
 _HEAD_KERNEL = 2
@@ -207,3 +226,120 @@ def build_ggcnn(config: GGCNNConfig | None = None) -> GGCNN:
 def build_grconvnet(config: GRConvNetConfig | None = None) -> GRConvNet:
     """An untrained GR-ConvNet (default: RGB-D, 32 channels, 5 residual blocks, 300 px)."""
     return GRConvNet(config if config is not None else GRConvNetConfig())
+
+
+GRCONVNET_PEER_CONFIG = GRConvNetConfig(in_channels=4, channels=16, residual_blocks=5, input_size=224)
+"""The peer's published Cornell RGB-D weights: 16 base channels, fed 224 px."""
+
+_PEER_FIXED_MODULES = {
+    "conv1": "encoder.0.0",
+    "bn1": "encoder.0.1",
+    "conv2": "encoder.1.0",
+    "bn2": "encoder.1.1",
+    "conv3": "encoder.2.0",
+    "bn3": "encoder.2.1",
+    "conv4": "decoder.0.0",
+    "bn4": "decoder.0.1",
+    "conv5": "decoder.1.0",
+    "bn5": "decoder.1.1",
+    "conv6": "decoder.2",
+    "pos_output": "heads.quality",
+    "cos_output": "heads.cos",
+    "sin_output": "heads.sin",
+    "width_output": "heads.width",
+}
+_PEER_RESIDUAL_LAYERS = {"conv1": "conv1", "bn1": "norm1", "conv2": "conv2", "bn2": "norm2"}
+_TENSOR_NAMES = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
+"""The tensors of a convolution or a BatchNorm, named alike by PyTorch in both projects."""
+
+
+def grconvnet_peer_module_names(residual_blocks: int = GRCONVNET_PEER_CONFIG.residual_blocks) -> dict[str, str]:
+    """The peer's module names mapped to ours, e.g. ``"res2.bn1"`` -> ``"residual.1.norm1"``.
+
+    A state-dict key is a module name, a dot and the tensor's name (``weight``, ``running_mean``, ...),
+    which both sides share.
+    """
+    names = dict(_PEER_FIXED_MODULES)
+    for block in range(residual_blocks):
+        for theirs, ours in _PEER_RESIDUAL_LAYERS.items():
+            names[f"res{block + 1}.{theirs}"] = f"residual.{block}.{ours}"
+    return names
+
+
+def _read_state_dict(source: Path, what: str) -> dict[str, Tensor]:
+    if not source.is_file():
+        raise CheckpointError(f"{what} file {source} does not exist or is not a file")
+    try:
+        return load_file(source, device="cpu")
+    except (OSError, SafetensorError) as err:
+        raise CheckpointError(f"{what} file {source} is not a readable safetensors file: {err}") from err
+
+
+def _first_problem(expected: Mapping[str, Tensor], given: Mapping[str, Tensor]) -> str:
+    """The first difference in names or shapes, in the file's names where there are any; "" when none."""
+    missing = [name for name in expected if name not in given]
+    unexpected = [name for name in given if name not in expected]
+    wrong_shape = [name for name in expected if name in given and given[name].shape != expected[name].shape]
+    problems = [f"missing key {name!r}" for name in missing]
+    problems += [f"unexpected key {name!r}" for name in unexpected]
+    problems += [
+        f"key {name!r} has shape {list(given[name].shape)}, expected {list(expected[name].shape)}"
+        for name in wrong_shape
+    ]
+    if not problems:
+        return ""
+    more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
+    return problems[0] + more
+
+
+def _load_strictly(model: nn.Module, state_dict: Mapping[str, Tensor], source: Path, what: str) -> None:
+    try:
+        model.load_state_dict(state_dict, strict=True)
+    except RuntimeError as err:
+        # Names and shapes were checked before: what is left is a tensor that cannot be copied (its dtype).
+        raise CheckpointError(f"{what} file {source}: {err}") from err
+    model.eval()
+
+
+def load_grconvnet_peer(
+    path: str | os.PathLike[str], config: GRConvNetConfig = GRCONVNET_PEER_CONFIG
+) -> GRConvNet:
+    """Our :class:`GRConvNet` (``config``, default the peer's 16 channels) holding the peer's weights at ``path``.
+
+    ``path`` is a safetensors state dict in the peer's names. A missing or unreadable file, a key
+    that is missing or left over, or a tensor of another shape raises one :class:`CheckpointError`
+    naming the file and the first problem (in the peer's key names). The model is in eval mode.
+    """
+    source = Path(path)
+    what = "GR-ConvNet peer weights"
+    theirs = _read_state_dict(source, what)
+    model = GRConvNet(config)
+    ours_by_theirs = {
+        f"{their_module}.{tensor}": f"{our_module}.{tensor}"
+        for their_module, our_module in grconvnet_peer_module_names(config.residual_blocks).items()
+        for tensor in _TENSOR_NAMES
+    }
+    theirs_by_ours = {ours: their_key for their_key, ours in ours_by_theirs.items()}
+    # The expected tensors in the peer's names, so that every message speaks the file's language.
+    expected = {theirs_by_ours[name]: tensor for name, tensor in model.state_dict().items()}
+    problem = _first_problem(expected, theirs)
+    if problem:
+        raise CheckpointError(f"{what} file {source} does not fit {config}: {problem}")
+    _load_strictly(model, {ours_by_theirs[key]: tensor for key, tensor in theirs.items()}, source, what)
+    return model
+
+
+def load_ggcnn_weights(path: str | os.PathLike[str], config: GGCNNConfig | None = None) -> GGCNN:
+    """Our :class:`GGCNN` (``config``, default depth at 300 px) with the state dict at ``path`` (safetensors).
+
+    The file holds ``GGCNN.state_dict()`` under its own names; errors as for :func:`load_grconvnet_peer`.
+    """
+    source = Path(path)
+    what = "GG-CNN weights"
+    given = _read_state_dict(source, what)
+    model = GGCNN(config if config is not None else GGCNNConfig())
+    problem = _first_problem(model.state_dict(), given)
+    if problem:
+        raise CheckpointError(f"{what} file {source} does not fit {model.config}: {problem}")
+    _load_strictly(model, given, source, what)
+    return model

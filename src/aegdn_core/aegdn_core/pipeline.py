@@ -1,13 +1,17 @@
 """The detection pipeline from an aligned RGB-D frame to ranked 6-DoF grasps: one place for it.
 
-The ROS detector node, offline bag detection and ``aegdn predict`` all call :meth:`GraspDetector.detect`,
-so a grasp found live is the grasp found offline. Stages: crop and prepare the input (the training
-function), run the network, find peaks in the maps, read each peak's depth robustly, deproject into
-the camera frame, and express it in the base frame.
+The ROS detector node, offline bag detection and ``aegdn predict`` all call :meth:`GraspPredictor.detect`,
+so a grasp found live is the grasp found offline. :class:`GraspPredictor` holds what every predictor
+shares: the frame checks, reading each grasp's depth robustly, deprojecting it into the camera frame and
+expressing it in the base frame. A subclass supplies the one model-specific stage,
+:meth:`GraspPredictor.image_grasps` (image in, grasps in image pixels out). :class:`GraspDetector` is
+AE-GDN's: crop and prepare the input (the training function), run the network, find peaks in the maps.
+The peer networks and the baselines are in :mod:`aegdn_core.predictors`.
 """
 
 from __future__ import annotations
 
+import abc
 import copy
 import dataclasses
 import logging
@@ -15,6 +19,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 import torch
@@ -40,7 +45,14 @@ from aegdn_core.symmetry import DEFAULT_SYMMETRY, SymmetrySet, symmetric_forward
 
 __all__ = [
     "CROP_METADATA_KEY",
-    "Detection", "DetectorConfig", "GraspCandidate", "GraspDetector", "default_weights_path"]
+    "Detection",
+    "DetectorConfig",
+    "GraspCandidate",
+    "GraspDetector",
+    "GraspPredictor",
+    "ImageGrasps",
+    "default_weights_path",
+]
 
 _LOG = logging.getLogger(__name__)
 
@@ -118,70 +130,55 @@ class Detection:
         return tuple(c for c in self.candidates if c.in_camera is not None)
 
 
-class GraspDetector:
-    """AE-GDN plus pre- and post-processing; owns the model and the device it runs on.
+@dataclass(frozen=True)
+class ImageGrasps:
+    """What the model-specific stage found in one frame, before any depth is read.
 
-    ``backend`` and ``precision`` choose how the network runs (:func:`aegdn_core.backends.make_backend`):
-    the default ``fused`` fp32 is exact to about 2e-5 and about 2.5x faster than eager PyTorch on a CPU;
-    ``compiled`` bf16 is the fastest where AMX and a compiler exist (see ``aegdn benchmark``).
+    ``grasps`` in full-image pixels, best first; ``quality_map`` ``[S, S]`` over ``crop`` (``S`` =
+    ``crop.output_size``), the map the debug image blends over the crop; the three stage timings in seconds.
     """
 
-    def __init__(
-        self,
-        model: AEGDN,
-        model_config: ModelConfig,
-        config: DetectorConfig | None = None,
-        device: str = "cpu",
-        backend: BackendKind = "fused",
-        precision: Precision = "fp32",
-    ) -> None:
-        self.model_config = model_config
+    grasps: tuple[DetectedGrasp, ...]
+    quality_map: NDArray[np.float32]
+    crop: CropResize
+    preprocess_s: float
+    inference_s: float
+    postprocess_s: float
+
+
+class GraspPredictor(abc.ABC):
+    """A way to find grasps in an aligned frame, behind the one :meth:`detect` every caller uses.
+
+    Subclasses implement :meth:`image_grasps` and :meth:`describe`; the frame checks, the depth
+    lookup, deprojection and the base-frame transform are here, so every predictor's grasps are
+    located alike and a benchmark compares only what the predictors themselves do.
+    """
+
+    def __init__(self, config: DetectorConfig | None = None) -> None:
         self.config = config or DetectorConfig()
-        self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
-        example_shape = (model_config.in_channels, model_config.input_size, model_config.input_size)
-        self.backend = make_backend(self.model, backend, precision, self.device, example_shape=example_shape)
 
-    @classmethod
-    def from_checkpoint(
-        cls,
-        weights: str | Path | None = None,
-        config: DetectorConfig | None = None,
-        device: str = "cpu",
-        backend: BackendKind = "fused",
-        precision: Precision = "fp32",
-    ) -> GraspDetector:
-        """A detector with the weights of a checkpoint in our safe format (default: the shipped ones).
+    @abc.abstractmethod
+    def describe(self) -> str:
+        """One line saying what predicts (model, weights, how it runs), for a start-up log."""
 
-        Weights carry the crop they were trained on (metadata ``crop_size_px``): with ``crop_size_px`` 0 and
-        no region of interest, the detector uses it, so objects appear at the scale the network learnt.
-        """
-        loaded = load_checkpoint(Path(weights) if weights else default_weights_path(), device="cpu")
-        config = config or DetectorConfig()
-        trained_crop_px = int(loaded.metadata.get(CROP_METADATA_KEY, "0") or 0)
-        if config.crop_size_px == 0 and config.roi_xywh is None and trained_crop_px > 0:
-            config = dataclasses.replace(config, crop_size_px=trained_crop_px)
-            _LOG.info("using the %d px centre crop the weights were trained with", trained_crop_px)
-        return cls(loaded.model, loaded.config, config, device, backend, precision)
+    @abc.abstractmethod
+    def image_grasps(
+        self,
+        rgb: NDArray[np.uint8] | None,
+        depth_m: NDArray[np.floating],
+        intrinsics: CameraIntrinsics,
+    ) -> ImageGrasps:
+        """Grasps of a checked frame in full-image pixels (see :meth:`detect` for the arrays)."""
 
-    def warm_up(self) -> None:
-        """Run the network once on zeros, as detection runs it (one copy per symmetry): its first pass is
-        several times slower (kernel selection, allocations; a compiled backend compiles for each batch
-        size), and a live node would skip the camera frames queued behind it."""
-        shape = (1, self.model_config.in_channels, self.model_config.input_size, self.model_config.input_size)
-        symmetric_forward(self.backend, torch.zeros(shape, device=self.device), symmetries(self.config.symmetry))
+    def warm_up(self) -> None:  # noqa: B027 - deliberately not abstract: most predictors have nothing to warm
+        """Make the first real frame as fast as the later ones; nothing to do unless a subclass says so."""
 
-    def with_config(self, config: DetectorConfig) -> GraspDetector:
-        """The same network, device and backend with other crop and post-processing settings (nothing rebuilt)."""
-        detector = copy.copy(self)
-        detector.config = config
-        return detector
-
-    def predict_maps(self, network_input: NDArray[np.float32]) -> tuple[NDArray[np.float32], ...]:
-        """The four raw output maps ``[S, S]`` (quality, cos 2θ, sin 2θ, width) of one ``[C, S, S]`` input."""
-        batch = torch.from_numpy(np.ascontiguousarray(network_input))[None].to(self.device)
-        outputs = symmetric_forward(self.backend, batch, symmetries(self.config.symmetry))
-        return tuple(o[0, 0].float().cpu().numpy() for o in outputs)
+    def with_config(self, config: DetectorConfig) -> Self:
+        """The same predictor (network, device, backend, random generator) with other crop and
+        post-processing settings; nothing is rebuilt."""
+        predictor = copy.copy(self)
+        predictor.config = config
+        return predictor
 
     def detect(
         self,
@@ -208,23 +205,19 @@ class GraspDetector:
             raise InputError(
                 f"camera info is for {intrinsics.width}x{intrinsics.height} but the depth image is {width}x{height}"
             )
-        started = time.perf_counter()
-        crop = self.config.crop_for(height, width, self.model_config.input_size)
-        network_input = prepare_input(rgb, depth, crop, self.model_config.modality)
-        prepared = time.perf_counter()
-        maps = self.predict_maps(network_input)
-        inferred = time.perf_counter()
-        decoded = decode_maps(*maps, config=self.config.postprocess)
-        grasps = grasps_from_decoded(decoded, self.config.postprocess, crop)
-        candidates = tuple(self._locate(g, depth, intrinsics, T_base_camera, base_frame, camera_frame) for g in grasps)
-        finished = time.perf_counter()
+        found = self.image_grasps(rgb, depth, intrinsics)
+        located_from = time.perf_counter()
+        candidates = tuple(
+            self._locate(g, depth, intrinsics, T_base_camera, base_frame, camera_frame) for g in found.grasps
+        )
+        locating_s = time.perf_counter() - located_from
         return Detection(
             candidates=candidates,
-            quality_map=decoded.quality,
-            crop=crop,
-            preprocess_s=prepared - started,
-            inference_s=inferred - prepared,
-            postprocess_s=finished - inferred,
+            quality_map=found.quality_map,
+            crop=found.crop,
+            preprocess_s=found.preprocess_s,
+            inference_s=found.inference_s,
+            postprocess_s=found.postprocess_s + locating_s,
         )
 
     def _locate(
@@ -247,3 +240,103 @@ class GraspDetector:
         in_camera = grasp_pose_in_camera(grasp, z, intrinsics, frame=camera_frame)
         in_base = None if T_base_camera is None else transform_grasp(T_base_camera, in_camera, base_frame)
         return GraspCandidate(grasp, z, in_camera, in_base)
+
+
+class GraspDetector(GraspPredictor):
+    """AE-GDN plus pre- and post-processing; owns the model and the device it runs on.
+
+    ``backend`` and ``precision`` choose how the network runs (:func:`aegdn_core.backends.make_backend`):
+    the default ``fused`` fp32 is exact to about 2e-5 and about 2.5x faster than eager PyTorch on a CPU;
+    ``compiled`` bf16 is the fastest where AMX and a compiler exist (see ``aegdn benchmark``).
+    ``weights_path`` only names the checkpoint in :meth:`describe` (set by :meth:`from_checkpoint`).
+    """
+
+    def __init__(
+        self,
+        model: AEGDN,
+        model_config: ModelConfig,
+        config: DetectorConfig | None = None,
+        device: str = "cpu",
+        backend: BackendKind = "fused",
+        precision: Precision = "fp32",
+        *,
+        weights_path: Path | None = None,
+    ) -> None:
+        super().__init__(config)
+        self.model_config = model_config
+        self.weights_path = weights_path
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        example_shape = (model_config.in_channels, model_config.input_size, model_config.input_size)
+        self.backend = make_backend(self.model, backend, precision, self.device, example_shape=example_shape)
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        weights: str | Path | None = None,
+        config: DetectorConfig | None = None,
+        device: str = "cpu",
+        backend: BackendKind = "fused",
+        precision: Precision = "fp32",
+    ) -> GraspDetector:
+        """A detector with the weights of a checkpoint in our safe format (default: the shipped ones).
+
+        Weights carry the crop they were trained on (metadata ``crop_size_px``): with ``crop_size_px`` 0 and
+        no region of interest, the detector uses it, so objects appear at the scale the network learnt.
+        """
+        source = Path(weights) if weights else default_weights_path()
+        loaded = load_checkpoint(source, device="cpu")
+        config = config or DetectorConfig()
+        trained_crop_px = int(loaded.metadata.get(CROP_METADATA_KEY, "0") or 0)
+        if config.crop_size_px == 0 and config.roi_xywh is None and trained_crop_px > 0:
+            config = dataclasses.replace(config, crop_size_px=trained_crop_px)
+            _LOG.info("using the %d px centre crop the weights were trained with", trained_crop_px)
+        return cls(loaded.model, loaded.config, config, device, backend, precision, weights_path=source)
+
+    def describe(self) -> str:
+        """AE-GDN's input, size, weights and how it runs."""
+        model = self.model_config
+        weights = self.weights_path if self.weights_path is not None else "given in memory"
+        return (
+            f"AE-GDN ({model.modality}, {model.input_size} px input, {model.dense_layers} dense layers), "
+            f"weights {weights}, {self.backend.name} on {self.device}, symmetry {self.config.symmetry}"
+        )
+
+    def warm_up(self) -> None:
+        """Run the network once on zeros, as detection runs it (one copy per symmetry): its first pass is
+        several times slower (kernel selection, allocations; a compiled backend compiles for each batch
+        size), and a live node would skip the camera frames queued behind it."""
+        shape = (1, self.model_config.in_channels, self.model_config.input_size, self.model_config.input_size)
+        symmetric_forward(self.backend, torch.zeros(shape, device=self.device), symmetries(self.config.symmetry))
+
+    def predict_maps(self, network_input: NDArray[np.float32]) -> tuple[NDArray[np.float32], ...]:
+        """The four raw output maps ``[S, S]`` (quality, cos 2θ, sin 2θ, width) of one ``[C, S, S]`` input."""
+        batch = torch.from_numpy(np.ascontiguousarray(network_input))[None].to(self.device)
+        outputs = symmetric_forward(self.backend, batch, symmetries(self.config.symmetry))
+        return tuple(o[0, 0].float().cpu().numpy() for o in outputs)
+
+    def image_grasps(
+        self,
+        rgb: NDArray[np.uint8] | None,
+        depth_m: NDArray[np.floating],
+        intrinsics: CameraIntrinsics,
+    ) -> ImageGrasps:
+        """AE-GDN's stage: crop, prepare the input as in training, run the network, decode its peaks."""
+        started = time.perf_counter()
+        height, width = np.shape(depth_m)
+        crop = self.config.crop_for(height, width, self.model_config.input_size)
+        network_input = prepare_input(rgb, depth_m, crop, self.model_config.modality)
+        prepared = time.perf_counter()
+        maps = self.predict_maps(network_input)
+        inferred = time.perf_counter()
+        decoded = decode_maps(*maps, config=self.config.postprocess)
+        grasps = grasps_from_decoded(decoded, self.config.postprocess, crop)
+        finished = time.perf_counter()
+        return ImageGrasps(
+            grasps=tuple(grasps),
+            quality_map=decoded.quality,
+            crop=crop,
+            preprocess_s=prepared - started,
+            inference_s=inferred - prepared,
+            postprocess_s=finished - inferred,
+        )

@@ -26,7 +26,9 @@ __all__ = [
     "OPENING_EDGE_RGB",
     "QUALITY_OVERLAY_ALPHA",
     "blend_quality_map",
+    "contact_sheet",
     "draw_grasp_rectangles",
+    "labelled_thumbnail",
     "render_detection",
 ]
 
@@ -38,6 +40,13 @@ LINE_THICKNESS_PX = 1
 BEST_LINE_THICKNESS_PX = 2
 _CENTRE_RADIUS_PX = 2
 _UINT8_MAX = 255
+
+
+SHEET_COLUMNS = 4
+SHEET_THUMB_WIDTH_PX = 320
+SHEET_LABEL_SCALE = 0.5
+SHEET_LABEL_ORIGIN_PX = (6, 18)
+SHEET_LABEL_RGB = (255, 255, 255)
 
 
 def _check_rgb(rgb: NDArray[np.generic]) -> NDArray[np.uint8]:
@@ -100,3 +109,27 @@ def render_detection(
 ) -> NDArray[np.uint8]:
     """The debug picture: :func:`blend_quality_map`, then :func:`draw_grasp_rectangles`."""
     return draw_grasp_rectangles(blend_quality_map(rgb, quality_map, crop, alpha), grasps)
+
+
+def contact_sheet(thumbnails: Sequence[NDArray[np.uint8]], columns: int = SHEET_COLUMNS) -> NDArray[np.uint8]:
+    """``[rows * h, columns * w, 3]``: equally sized RGB thumbnails row by row, black where none is left."""
+    if not thumbnails:
+        raise ValueError("a contact sheet needs at least one picture")
+    height, width = thumbnails[0].shape[:2]
+    rows = -(-len(thumbnails) // columns)
+    sheet = np.zeros((rows * height, columns * width, 3), dtype=np.uint8)
+    for index, picture in enumerate(thumbnails):
+        row, column = divmod(index, columns)
+        sheet[row * height : (row + 1) * height, column * width : (column + 1) * width] = picture
+    return sheet
+
+
+def labelled_thumbnail(picture: NDArray[np.uint8], label: str) -> NDArray[np.uint8]:
+    """``picture`` scaled to the sheet's thumbnail width, with ``label`` written in its top-left corner."""
+    height = round(picture.shape[0] * SHEET_THUMB_WIDTH_PX / picture.shape[1])
+    small = cv2.resize(picture, (SHEET_THUMB_WIDTH_PX, height), interpolation=cv2.INTER_AREA)
+    cv2.putText(
+        small, label, SHEET_LABEL_ORIGIN_PX, cv2.FONT_HERSHEY_SIMPLEX, SHEET_LABEL_SCALE, SHEET_LABEL_RGB, 1,
+        cv2.LINE_AA,
+    )  # fmt: skip
+    return small

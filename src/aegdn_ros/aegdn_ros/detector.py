@@ -4,9 +4,10 @@ Colour and depth are paired by stamp; the newest pair waits in a one-item slot f
 thread, so frames the network cannot keep up with are skipped and counted, never queued. Each pair is
 converted (``np.frombuffer``, no per-pixel copies), checked, given the camera pose at its stamp
 (eye-in-hand: hand pose history x calibration; otherwise a fixed transform) and handed to
-:class:`aegdn_core.pipeline.GraspDetector`. Every bad input is reported by kind: a rate-limited log
-line and a diagnostic status; the next good frame is served as usual. The ``~/detect`` service
-answers with the grasps of the next usable frame set (a coroutine: waiting holds no thread).
+:class:`aegdn_core.pipeline.GraspPredictor` (AE-GDN or another predictor, by ``model``). Every bad input
+is reported by kind: a rate-limited log line and a diagnostic status; the next good frame is served as
+usual. The ``~/detect`` service answers with the grasps of the next usable frame set (a coroutine:
+waiting holds no thread).
 
 The node runs in a single-threaded executor, with inference in a thread of its own: rclpy 7.1's
 ``MultiThreadedExecutor`` hands a ready callback to its pool again and again until a pool thread
@@ -42,8 +43,9 @@ from visualization_msgs.msg import MarkerArray
 
 from aegdn_core.camera import CAMERA_FRAME, CameraIntrinsics
 from aegdn_core.errors import CheckpointError, InputError
-from aegdn_core.pipeline import Detection, GraspDetector
+from aegdn_core.pipeline import Detection, GraspDetector, GraspPredictor
 from aegdn_core.pose_history import PoseHistory
+from aegdn_core.predictors import make_predictor
 from aegdn_core.visualize import render_detection
 from aegdn_interfaces.msg import GraspArray
 from aegdn_interfaces.srv import Detect
@@ -142,7 +144,7 @@ class _Settings:
     """Config and the detector built from it, swapped as one reference when parameters change."""
 
     config: DetectorNodeConfig
-    detector: GraspDetector
+    detector: GraspPredictor
 
 
 class _Result(NamedTuple):
@@ -174,11 +176,13 @@ def _check_device(device: str) -> None:
         raise ParameterError(f"parameter 'device' is {device!r} but only {torch.cuda.device_count()} CUDA device(s)")
 
 
-def load_detector(config: DetectorNodeConfig) -> GraspDetector:
-    """The pipeline for ``config``; a :class:`ParameterError` names the parameter at fault."""
+def load_detector(config: DetectorNodeConfig) -> GraspPredictor:
+    """The predictor ``config.model`` with its weights, warmed up; a :class:`ParameterError` names the
+    parameter at fault."""
     _check_device(config.device)
     try:
-        detector = GraspDetector.from_checkpoint(
+        detector = make_predictor(
+            config.model,
             config.weights_path,
             config.detector_config(),
             config.device,
@@ -186,10 +190,12 @@ def load_detector(config: DetectorNodeConfig) -> GraspDetector:
             precision=config.precision,  # type: ignore[arg-type]
         )
         detector.warm_up()
-    except CheckpointError as err:
-        hint = "" if config.weights else " (weights is empty, meaning the shipped default; pass weights:=<checkpoint>)"
+    except (CheckpointError, InputError) as err:
+        # config_from_values already refused an unknown model, so what is left is about the weights.
+        hint = "" if config.weights else f" (weights is empty: model {config.model}'s default; pass weights:=<file>)"
         raise ParameterError(f"parameter 'weights': {err}{hint}") from err
-    check_against_checkpoint(config, detector.model_config)
+    if isinstance(detector, GraspDetector):
+        check_against_checkpoint(config, detector.model_config)
     return detector
 
 
@@ -277,7 +283,7 @@ class DetectorNode(Node):
         self.create_service(Detect, DETECT_SERVICE, self._on_detect, callback_group=ReentrantCallbackGroup())
 
     def _start_up_line(self) -> str:
-        config, model = self._settings.config, self._settings.detector.model_config
+        config = self._settings.config
         pose = (
             f"eye-in-hand: hand pose on {self._hand_sub.topic_name} x hand_camera_transform "
             f"{list(config.hand_camera_transform)}"
@@ -285,8 +291,8 @@ class DetectorNode(Node):
             else f"fixed camera at base_camera_transform {list(config.base_camera_transform)}"
         )
         return (
-            f"detector ready: weights {config.weights_path} ({model.modality}, {model.input_size} px input, "
-            f"{model.dense_layers} dense layers), device {config.device}; colour {self._color_sub.topic_name}, "
+            f"detector ready: model {config.model}: {self._settings.detector.describe()}; "
+            f"colour {self._color_sub.topic_name}, "
             f"depth {self._depth_sub.topic_name}, camera info {self._info_sub.topic_name} "
             f"(QoS {config.qos_reliability}, depth {config.qos_depth}); {pose}; grasps in frame "
             f"'{config.base_frame}' on {self._grasp_pose_pub.topic_name}, {self._grasps_pub.topic_name}, "

@@ -4,8 +4,8 @@ Every parameter is described by a :class:`ParameterSpec` in :data:`PARAMETER_SPE
 them with :func:`declare_detector_parameters` and turns their values into a :class:`DetectorNodeConfig`
 with :func:`config_from_values`, the one validation function. The same function checks a change at run
 time (:func:`validate_parameter_changes`, wired through ``add_on_set_parameters_callback``), so a value
-the node refuses at start-up is also refused later. Parameters that fix the network, the device or the
-subscriptions are read-only: they take effect only at start-up.
+the node refuses at start-up is also refused later. Parameters that fix the predictor (``model``), its
+weights, the device or the subscriptions are read-only: they take effect only at start-up.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from aegdn_core.errors import InputError
 from aegdn_core.model import INPUT_SIZE_MULTIPLE_PX, ModelConfig
 from aegdn_core.pipeline import DetectorConfig, default_weights_path
 from aegdn_core.postprocess import PostprocessConfig
+from aegdn_core.predictors import PREDICTOR_NAMES, default_grconvnet_weights_path
 from aegdn_core.symmetry import SYMMETRY_SETS
 from aegdn_ros.param_values import (
     ParameterError,
@@ -43,6 +44,7 @@ from aegdn_ros.param_values import (
 
 __all__ = [
     "MODALITIES",
+    "MODELS",
     "PARAMETER_NAMES",
     "PARAMETER_SPECS",
     "QOS_RELIABILITIES",
@@ -59,6 +61,8 @@ __all__ = [
 ]
 
 MODALITIES = ("depth", "rgb", "rgbd")
+MODELS = PREDICTOR_NAMES
+_MODELS_WITHOUT_WEIGHTS = ("blob", "random")
 QOS_RELIABILITIES = ("best_effort", "reliable")
 _DEVICE_PATTERN = re.compile(r"cpu|cuda(:\d+)?")
 _POSE_LENGTH = 7
@@ -89,15 +93,30 @@ class ParameterSpec:
 
 PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
+        "model",
+        "aegdn",
+        "What predicts the grasps: aegdn (our network, the default), grconvnet (the GR-ConvNet peer with its "
+        "published Cornell RGB-D weights, fed at Cornell's pixel scale), ggcnn (our GG-CNN re-implementation; "
+        "needs weights), blob (no network: the largest blob above the table, grasped across its minor axis) or "
+        "random (no network: a random valid pixel and angle, a 6 cm opening; the floor of a benchmark). "
+        "Everything else (topics, depth lookup, frames) is the same for all.",
+        read_only=True,
+        constraints="one of " + ", ".join(PREDICTOR_NAMES),
+    ),
+    ParameterSpec(
         "weights",
         "",
-        f"Checkpoint in the aegdn format (safetensors). Empty: the shipped weights, {default_weights_path()}.",
+        "Weights of the chosen model (safetensors). aegdn: a checkpoint in the aegdn format, empty = the shipped "
+        f"weights, {default_weights_path()}; grconvnet: a state dict in the peer's names, empty = the peer's "
+        f"weights, {default_grconvnet_weights_path()}; ggcnn: a state dict of aegdn_core.peers.GGCNN, required; "
+        "blob and random: must be empty.",
         read_only=True,
     ),
     ParameterSpec(
         "modality",
         "",
-        "Network input: depth, rgb or rgbd. Empty: the checkpoint's; otherwise it must equal the checkpoint's.",
+        "AE-GDN's input: depth, rgb or rgbd. Empty: the checkpoint's; otherwise it must equal the checkpoint's. "
+        "Not used by the other models.",
         read_only=True,
         constraints="one of '', depth, rgb, rgbd",
     ),
@@ -122,7 +141,8 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
         "input_size",
         0,
-        "Network input side in pixels. 0: the checkpoint's; otherwise it must equal the checkpoint's.",
+        "AE-GDN's input side in pixels. 0: the checkpoint's; otherwise it must equal the checkpoint's. Not used "
+        "by the other models (GR-ConvNet 224, GG-CNN 300).",
         read_only=True,
         integer_range=(0, _MAX_INPUT_SIZE_PX, INPUT_SIZE_MULTIPLE_PX),
     ),
@@ -260,6 +280,7 @@ PARAMETER_NAMES = frozenset(_SPECS_BY_NAME)
 class DetectorNodeConfig:
     """The detector node's settings, checked; built only by :func:`config_from_values`."""
 
+    model: str
     weights: str
     modality: str
     device: str
@@ -289,9 +310,16 @@ class DetectorNodeConfig:
     error_log_period_s: float
 
     @property
-    def weights_path(self) -> Path:
-        """The checkpoint to load: ``weights``, or the shipped weights when it is empty."""
-        return Path(self.weights).expanduser() if self.weights else default_weights_path()
+    def weights_path(self) -> Path | None:
+        """The weights to load: ``weights``, or when it is empty the model's default (AE-GDN: the shipped
+        weights; GR-ConvNet: the peer's), None for a model without weights."""
+        if self.weights:
+            return Path(self.weights).expanduser()
+        if self.model == "aegdn":
+            return default_weights_path()
+        if self.model == "grconvnet":
+            return default_grconvnet_weights_path()
+        return None
 
     @property
     def T_hand_camera(self) -> NDArray[np.float64]:  # noqa: N802 - named by its frames
@@ -383,6 +411,18 @@ def _roi(values: Mapping[str, Any]) -> tuple[int, int, int, int] | None:
     return None if width == 0 or height == 0 else (x, y, width, height)
 
 
+def _check_weights_for_model(model: str, weights: str) -> None:
+    if model == "ggcnn" and not weights:
+        raise ParameterError(
+            "parameter 'weights' must name a GG-CNN state dict (safetensors of aegdn_core.peers.GGCNN) when "
+            "model is 'ggcnn': no GG-CNN weights are shipped"
+        )
+    if model in _MODELS_WITHOUT_WEIGHTS and weights:
+        raise ParameterError(
+            f"parameter 'weights' must be empty when model is {model!r} (it has no weights), got {weights!r}"
+        )
+
+
 def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
     """The checked config of a complete set of parameter values; :class:`ParameterError` names the culprit.
 
@@ -400,8 +440,12 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
     if not base_frame:
         raise ParameterError("parameter 'base_frame' must not be empty")
     offset_x, offset_y = read_integers(values, "crop_offset", 2)
+    model = read_choice(values, "model", PREDICTOR_NAMES)
+    weights = read_string(values, "weights")
+    _check_weights_for_model(model, weights)
     config = DetectorNodeConfig(
-        weights=read_string(values, "weights"),
+        model=model,
+        weights=weights,
         modality=read_choice(values, "modality", ("", *MODALITIES)),
         device=device,
         backend=backend,
@@ -452,7 +496,10 @@ def validate_parameter_changes(current: Mapping[str, Any], changes: Mapping[str,
 
 
 def check_against_checkpoint(config: DetectorNodeConfig, model_config: ModelConfig) -> None:
-    """Refuse a ``modality`` or ``input_size`` that differs from the checkpoint's (empty / 0: take it)."""
+    """Refuse a ``modality`` or ``input_size`` that differs from the AE-GDN checkpoint's (empty / 0: take it).
+
+    Only for ``model`` aegdn: the other models fix their own input.
+    """
     if config.modality and config.modality != model_config.modality:
         raise ParameterError(
             f"parameter 'modality' is {config.modality!r} but checkpoint {config.weights_path} was trained "

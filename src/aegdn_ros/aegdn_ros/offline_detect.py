@@ -1,7 +1,7 @@
 """``ros2 run aegdn_ros detect_bag <bag> --out grasps.jsonl``: the detector's pipeline over a bag, no ROS graph.
 
 Messages go straight from the bag reader (``rosbags`` objects, which have the ROS field names) through
-the node's own conversions into :meth:`aegdn_core.pipeline.GraspDetector.detect`, with the node's
+the node's own conversions into :meth:`aegdn_core.pipeline.GraspPredictor.detect`, with the node's
 settings: the same parameters (``--param name:=value``, ``--params-file``), the same
 :class:`~aegdn_ros.detector_params.DetectorNodeConfig` and :func:`~aegdn_ros.detector.load_detector`,
 the same colour/depth pairing (:class:`~aegdn_ros.sync.ApproximatePairer`), camera-pose lookup
@@ -43,9 +43,9 @@ from std_msgs.msg import Header
 
 from aegdn_core.camera import CAMERA_FRAME, CameraIntrinsics
 from aegdn_core.errors import InputError
-from aegdn_core.pipeline import Detection, GraspDetector
+from aegdn_core.pipeline import Detection, GraspPredictor
 from aegdn_core.pose_history import PoseHistory
-from aegdn_core.visualize import render_detection
+from aegdn_core.visualize import contact_sheet, labelled_thumbnail, render_detection
 from aegdn_interfaces.msg import GraspArray
 from aegdn_ros.bag_io import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, HAND_POSE_TOPIC, BagMessage, BagReader
 from aegdn_ros.conversions import camera_info_to_intrinsics, color_to_rgb, depth_to_metres, pose_to_matrix, time_to_ns
@@ -64,7 +64,6 @@ from aegdn_ros.sync import ApproximatePairer
 __all__ = [
     "FrameResult",
     "OfflineOptions",
-    "contact_sheet",
     "detect_bag",
     "frame_record",
     "grasp_array_record",
@@ -81,11 +80,6 @@ POSE_STAMPED_TYPE = "geometry_msgs/msg/PoseStamped"
 IGNORED_NODE_PARAMETERS = frozenset({"use_sim_time"})
 """Parameters a node command line often carries that mean nothing offline."""
 SHEET_MAX_FRAMES = 16
-SHEET_COLUMNS = 4
-SHEET_THUMB_WIDTH_PX = 320
-SHEET_LABEL_SCALE = 0.5
-SHEET_LABEL_ORIGIN_PX = (6, 18)
-SHEET_LABEL_RGB = (255, 255, 255)
 DEFAULT_VIDEO_FPS = 5.0
 VIDEO_FOURCC = "mp4v"
 _PARAMS_KEY = "ros__parameters"
@@ -245,7 +239,7 @@ def _camera_pose(config: DetectorNodeConfig, hand_poses: PoseHistory | None, sta
 
 
 def _detect_frame(
-    detector: GraspDetector,
+    detector: GraspPredictor,
     config: DetectorNodeConfig,
     color: Any,
     depth: Any,
@@ -273,7 +267,7 @@ def _detect_frame(
     return grasps, detection, rgb
 
 
-def detect_bag(reader: BagReader, config: DetectorNodeConfig, detector: GraspDetector) -> Iterator[FrameResult]:
+def detect_bag(reader: BagReader, config: DetectorNodeConfig, detector: GraspPredictor) -> Iterator[FrameResult]:
     """Every colour/depth frame set of the bag through the pipeline, in bag order.
 
     :class:`BagError` when the bag lacks a topic the config needs, carries another type on it, cannot
@@ -357,29 +351,6 @@ def _annotated(result: FrameResult) -> NDArray[np.uint8] | None:
     return render_detection(result.rgb, detection.quality_map, detection.crop, [c.image for c in detection.candidates])
 
 
-def contact_sheet(thumbnails: Sequence[NDArray[np.uint8]], columns: int = SHEET_COLUMNS) -> NDArray[np.uint8]:
-    """``[rows * h, columns * w, 3]``: equally sized RGB thumbnails row by row, black where none is left."""
-    if not thumbnails:
-        raise ValueError("a contact sheet needs at least one picture")
-    height, width = thumbnails[0].shape[:2]
-    rows = -(-len(thumbnails) // columns)
-    sheet = np.zeros((rows * height, columns * width, 3), dtype=np.uint8)
-    for index, picture in enumerate(thumbnails):
-        row, column = divmod(index, columns)
-        sheet[row * height : (row + 1) * height, column * width : (column + 1) * width] = picture
-    return sheet
-
-
-def _thumbnail(picture: NDArray[np.uint8], label: str) -> NDArray[np.uint8]:
-    height = round(picture.shape[0] * SHEET_THUMB_WIDTH_PX / picture.shape[1])
-    small = cv2.resize(picture, (SHEET_THUMB_WIDTH_PX, height), interpolation=cv2.INTER_AREA)
-    cv2.putText(
-        small, label, SHEET_LABEL_ORIGIN_PX, cv2.FONT_HERSHEY_SIMPLEX, SHEET_LABEL_SCALE, SHEET_LABEL_RGB, 1,
-        cv2.LINE_AA,
-    )  # fmt: skip
-    return small
-
-
 class _Pictures:
     """The optional outputs: every annotated frame into a video, a spread of them into a contact sheet."""
 
@@ -402,7 +373,7 @@ class _Pictures:
             best = f", best q {result.grasps.grasps[0].quality:.2f}" if result.grasps and result.grasps.grasps else ""
             count = len(result.grasps.grasps) if result.grasps else 0
             label = f"#{result.index} t={result.stamp_ns * _S_PER_NS:.2f}s {count} grasps{best}"
-            self._thumbnails.append(_thumbnail(picture, label))
+            self._thumbnails.append(labelled_thumbnail(picture, label))
 
     def _write_video_frame(self, picture: NDArray[np.uint8]) -> None:
         if self._video is None:

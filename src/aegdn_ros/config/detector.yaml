@@ -4,12 +4,13 @@
 /**:
   ros__parameters:
     # Network (read-only: set at start-up)
-    weights: ""                 # checkpoint; empty = the shipped weights
-    modality: ""                # depth | rgb | rgbd; empty = the checkpoint's
+    model: "aegdn"              # aegdn | grconvnet | ggcnn | blob | random: what predicts the grasps
+    weights: ""                 # the model's weights; empty = AE-GDN's shipped / GR-ConvNet's peer weights (ggcnn needs one)
+    modality: ""                # depth | rgb | rgbd; empty = the checkpoint's (AE-GDN only)
     device: "cpu"               # cpu | cuda | cuda:N
     backend: "compiled"         # eager, folded, fused (exact) or compiled (exact, fastest, default; ~10 s compile at start-up)
     precision: "fp32"           # fp32, or bf16 on CPUs with AMX / AVX512-BF16
-    input_size: 0               # px, multiple of 12; 0 = the checkpoint's
+    input_size: 0               # px, multiple of 12; 0 = the checkpoint's (AE-GDN only)
     symmetry: "rotations"       # none | rotations (4 passes, default) | dihedral (8): maps averaged over turned copies
     # Where to look and which grasps to keep
     crop_size: 0                # px square centre crop; 0 = the largest that fits

@@ -19,6 +19,7 @@ from aegdn_core.checkpoint import save_checkpoint
 from aegdn_core.errors import InputError
 from aegdn_core.model import ModelConfig, build_model
 from aegdn_core.pipeline import default_weights_path
+from aegdn_core.predictors import PREDICTOR_NAMES, default_grconvnet_weights_path
 from aegdn_core.symmetry import DEFAULT_SYMMETRY
 from aegdn_ros import detector_params
 from aegdn_ros.detector import DetectorNode
@@ -54,6 +55,20 @@ def test_the_defaults_make_a_valid_config() -> None:
 def test_an_empty_weights_parameter_means_the_shipped_weights() -> None:
     assert _config().weights_path == default_weights_path()
     assert _config(weights="/tmp/w.safetensors").weights_path == Path("/tmp/w.safetensors")
+
+
+def test_the_model_defaults_to_aegdn_and_its_description_lists_every_choice() -> None:
+    assert _config().model == "aegdn"
+    (spec,) = (spec for spec in PARAMETER_SPECS if spec.name == "model")
+    for name in PREDICTOR_NAMES:
+        assert name in spec.description
+        assert name in spec.constraints
+
+
+def test_an_empty_weights_parameter_means_the_chosen_models_default() -> None:
+    assert _config(model="grconvnet").weights_path == default_grconvnet_weights_path()
+    assert _config(model="blob").weights_path is None
+    assert _config(model="ggcnn", weights="/tmp/g.safetensors").weights_path == Path("/tmp/g.safetensors")
 
 
 def test_the_config_hands_its_detection_settings_to_the_core() -> None:
@@ -97,7 +112,7 @@ def test_every_parameter_is_described_and_every_number_has_a_range() -> None:
 
 def test_the_start_up_only_parameters_are_read_only() -> None:
     read_only = {spec.name for spec in PARAMETER_SPECS if spec.read_only}
-    start_up_only = {"weights", "modality", "device", "input_size", "symmetry", "qos_depth", "qos_reliability"}
+    start_up_only = {"model", "weights", "modality", "device", "input_size", "symmetry", "qos_depth", "qos_reliability"}
     assert start_up_only | {"eye_in_hand"} <= read_only
     assert "quality_threshold" not in read_only
 
@@ -130,6 +145,9 @@ def test_the_yaml_file_lists_every_parameter_with_its_default() -> None:
         ({"qos_reliability": "sometimes"}, "parameter 'qos_reliability' must be one of"),
         ({"symmetry": "mirrors"}, "parameter 'symmetry' must be one of"),
         ({"eye_in_hand": "yes"}, "parameter 'eye_in_hand' must be true or false"),
+        ({"model": "resnet"}, "parameter 'model' must be one of"),
+        ({"model": "ggcnn"}, "parameter 'weights' must name a GG-CNN state dict"),
+        ({"model": "random", "weights": "/tmp/w.safetensors"}, "parameter 'weights' must be empty when model is"),
     ],
 )
 def test_an_invalid_value_is_refused_with_a_reason_naming_the_parameter(changes: dict[str, Any], reason: str) -> None:
@@ -242,3 +260,28 @@ def test_missing_weights_stop_the_node_naming_the_parameter(context: Context, tm
 def test_cuda_without_a_cuda_device_stops_the_node_instead_of_falling_back(context: Context, weights: Path) -> None:
     with pytest.raises(ParameterError, match=r"parameter 'device' is 'cuda' but .* finds no CUDA device"):
         _node(context, weights=str(weights), device="cuda")
+
+
+def test_another_model_starts_without_the_checkpoint_checks_and_cannot_be_swapped(context: Context) -> None:
+    # modality depth would be refused against an RGB-D AE-GDN checkpoint; it does not concern the blob baseline.
+    node = _node(context, model="blob", modality="depth")
+    try:
+        assert node.config.model == "blob"
+        assert "model blob: blob baseline" in node._start_up_line()
+        swapped = node.set_parameters([Parameter("model", value="aegdn")])[0]
+        assert not swapped.successful
+        assert "read-only" in swapped.reason
+    finally:
+        node.destroy_node()
+
+
+def test_an_unknown_model_stops_the_node_naming_the_parameter(context: Context) -> None:
+    with pytest.raises(ParameterError, match="parameter 'model' must be one of"):
+        _node(context, model="resnet")
+
+
+def test_unusable_peer_weights_stop_the_node_naming_the_parameter(context: Context, tmp_path: Path) -> None:
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"not safetensors")
+    with pytest.raises(ParameterError, match=r"parameter 'weights': GR-ConvNet peer weights file .*garbage"):
+        _node(context, model="grconvnet", weights=str(garbage))

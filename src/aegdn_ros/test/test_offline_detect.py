@@ -25,13 +25,13 @@ from aegdn_core.camera import CameraIntrinsics, matrix_from_xyz_quat
 from aegdn_core.checkpoint import save_checkpoint
 from aegdn_core.model import ModelConfig, build_model
 from aegdn_core.pipeline import GraspDetector
+from aegdn_core.visualize import contact_sheet
 from aegdn_ros.bag_io import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, HAND_POSE_TOPIC, BagReader, BagWriter
 from aegdn_ros.conversions import array_to_image, matrix_to_pose, ns_to_time
 from aegdn_ros.detector_params import ParameterError
 from aegdn_ros.errors import BagError
 from aegdn_ros.grasp_messages import detection_to_grasp_array
 from aegdn_ros.offline_detect import (
-    contact_sheet,
     detect_bag,
     grasp_array_record,
     main,

@@ -17,8 +17,10 @@ Topics (names relative, so a namespace or remapping moves them):
 
 Services (``aegdn_interfaces``): ``move_hand`` (``MoveHand``: free-space or straight-line move of the
 hand; ``reached`` false with the reason when the target is out of reach, the arm then does not move),
-``set_gripper`` (``SetGripper``), ``reset_scene`` (``ResetScene``: seed, object count, split) and
-``get_grasp_outcome`` (``GetGraspOutcome``: hold, then judge the object lifted by the last close).
+``set_gripper`` (``SetGripper``), ``reset_scene`` (``ResetScene``: seed, object count, split; or a
+benchmark ``scenario`` of named YCB ``objects``, see :mod:`grasp_sim_bridge.benchmark_scenes`),
+``get_grasp_outcome`` (``GetGraspOutcome``: hold, then judge the object lifted by the last close) and
+``get_scene_objects`` (``GetSceneObjects``: which objects are on the table, removed, or fallen off).
 """
 
 from __future__ import annotations
@@ -44,14 +46,14 @@ from std_msgs.msg import Header
 
 from aegdn_core.errors import InputError
 from aegdn_interfaces.msg import GraspOutcome as GraspOutcomeMsg
-from aegdn_interfaces.srv import GetGraspOutcome, MoveHand, ResetScene, SetGripper
+from aegdn_interfaces.srv import GetGraspOutcome, GetSceneObjects, MoveHand, ResetScene, SetGripper
 from aegdn_ros.conversions import array_to_image, matrix_to_pose, ns_to_time, pose_to_matrix
 from aegdn_ros.errors import ConversionError
 from aegdn_ros.node_runner import run_node
 from aegdn_ros.param_values import read_choice, read_flag, read_integer, read_number, read_string
 from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.frames import FINGERTIP_CENTRE_IN_HAND_M
-from grasp_sim_bridge.records import Frame
+from grasp_sim_bridge.records import Frame, SceneInfo
 from grasp_sim_bridge.world import SimWorld
 
 __all__ = [
@@ -60,6 +62,7 @@ __all__ = [
     "COLOR_TOPIC",
     "DEPTH_TOPIC",
     "GET_OUTCOME_SERVICE",
+    "GET_SCENE_OBJECTS_SERVICE",
     "HAND_POSE_TOPIC",
     "JOINT_STATES_TOPIC",
     "MOVE_HAND_SERVICE",
@@ -87,6 +90,7 @@ MOVE_HAND_SERVICE = "move_hand"
 SET_GRIPPER_SERVICE = "set_gripper"
 RESET_SCENE_SERVICE = "reset_scene"
 GET_OUTCOME_SERVICE = "get_grasp_outcome"
+GET_SCENE_OBJECTS_SERVICE = "get_scene_objects"
 
 COMMAND_WALL_TIMEOUT_S = 120.0
 """Longest a service callback waits for the sim thread (a command's own timeout is in simulated time)."""
@@ -141,6 +145,8 @@ BRIDGE_PARAMETERS: tuple[BridgeParameter, ...] = (
     BridgeParameter("camera_frame", "camera_color_optical_frame", "frame_id of the images and camera info."),
     BridgeParameter("image_qos_reliability", "reliable", "reliable (reaches best_effort and reliable "
                     "subscribers) or best_effort."),
+    BridgeParameter("ycb_dir", "", "Folder of the YCB benchmark objects (Ycb<Name>/model.urdf) that reset_scene's "
+                    "scenarios place; empty: $AEGDN_YCB_DIR, else ../shared/objects/ycb beside the repository."),
 )
 
 
@@ -158,6 +164,7 @@ class BridgeConfig:
     base_frame: str
     camera_frame: str
     image_reliability: str
+    ycb_dir: str
     sim: SimConfig
 
 
@@ -183,6 +190,7 @@ def bridge_config_from_values(values: Mapping[str, Any]) -> BridgeConfig:
         base_frame=read_string(values, "base_frame", allow_empty=False),
         camera_frame=read_string(values, "camera_frame", allow_empty=False),
         image_reliability=read_choice(values, "image_qos_reliability", _RELIABILITIES),
+        ycb_dir=read_string(values, "ycb_dir"),
         sim=sim,
     )
 
@@ -366,12 +374,15 @@ class SimBridgeNode(Node):
         self.create_service(SetGripper, SET_GRIPPER_SERVICE, self._on_set_gripper, callback_group=group)
         self.create_service(ResetScene, RESET_SCENE_SERVICE, self._on_reset_scene, callback_group=group)
         self.create_service(GetGraspOutcome, GET_OUTCOME_SERVICE, self._on_get_outcome, callback_group=group)
+        self.create_service(
+            GetSceneObjects, GET_SCENE_OBJECTS_SERVICE, self._on_get_scene_objects, callback_group=group
+        )
         config = self._config
         self.get_logger().info(
             f"bridge ready: {config.sim.image_width_px}x{config.sim.image_height_px} frames at "
             f"{config.frame_rate_hz:g} Hz, /clock at {config.clock_rate_hz:g} Hz, first scene seed {config.seed} "
             f"with {config.object_count} {config.split} object(s); services {MOVE_HAND_SERVICE}, "
-            f"{SET_GRIPPER_SERVICE}, {RESET_SCENE_SERVICE}, {GET_OUTCOME_SERVICE}"
+            f"{SET_GRIPPER_SERVICE}, {RESET_SCENE_SERVICE}, {GET_OUTCOME_SERVICE}, {GET_SCENE_OBJECTS_SERVICE}"
         )
 
     def close(self) -> None:
@@ -465,7 +476,13 @@ class SimBridgeNode(Node):
     # --- scene and grasp state (sim thread) -------------------------------------------------------
 
     def _reset(self, world: SimWorld, seed: int, object_count: int, split: str) -> tuple[str, ...]:
-        scene = world.reset(seed=seed, n_objects=object_count, split=split)  # type: ignore[arg-type]
+        return self._adopt(world, world.reset(seed=seed, n_objects=object_count, split=split))  # type: ignore[arg-type]
+
+    def _reset_benchmark(self, world: SimWorld, scenario: str, names: list[str], seed: int) -> tuple[str, ...]:
+        ycb_dir = self._config.ycb_dir or None
+        return self._adopt(world, world.reset_benchmark(scenario, names, seed, ycb_dir))
+
+    def _adopt(self, world: SimWorld, scene: SceneInfo) -> tuple[str, ...]:
         self._object_names = dict(zip(scene.body_ids, scene.names, strict=True))
         self._closed = None
         self._last_joint_state = world.joint_state()
@@ -562,14 +579,37 @@ class SimBridgeNode(Node):
 
     def _on_reset_scene(self, request: ResetScene.Request, response: ResetScene.Response) -> ResetScene.Response:
         seed, count, split = int(request.seed), int(request.object_count), str(request.split)
+        scenario, objects = str(request.scenario), [str(name) for name in request.objects]
+        if not scenario and objects:
+            response.success = False
+            response.message = "scene not reset: objects name benchmark objects; set scenario (isolated, packed, pile)"
+            return response
         try:
-            names = self._sim.call(lambda world: self._reset(world, seed, count, split))
+            if scenario:
+                names = self._sim.call(lambda world: self._reset_benchmark(world, scenario, objects, seed))
+            else:
+                names = self._sim.call(lambda world: self._reset(world, seed, count, split))
         except (InputError, TimeoutError) as err:
             response.success, response.message = False, f"scene not reset: {err}"
             return response
         response.success, response.object_names = True, list(names)
-        response.message = f"seed {seed}, {split} split: {', '.join(names)}"
+        described = f"{scenario} scenario" if scenario else f"{split} split"
+        response.message = f"seed {seed}, {described}: {', '.join(names)}"
         self.get_logger().info(f"new scene: {response.message}")
+        return response
+
+    def _on_get_scene_objects(
+        self, request: GetSceneObjects.Request, response: GetSceneObjects.Response
+    ) -> GetSceneObjects.Response:
+        try:
+            objects = self._sim.call(lambda world: world.scene_objects())
+        except (InputError, TimeoutError) as err:
+            # The response has no message field: empty lists, and the reason in the log.
+            self.get_logger().warning(f"scene objects unavailable: {err}")
+            return response
+        response.on_table = list(objects.on_table)
+        response.removed = list(objects.removed)
+        response.fallen = list(objects.fallen)
         return response
 
     def _on_get_outcome(

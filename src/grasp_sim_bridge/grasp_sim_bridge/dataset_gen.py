@@ -25,6 +25,7 @@ written under ``.partial-`` names and renamed into place. ``dataset_card.json`` 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import math
@@ -53,6 +54,7 @@ from grasp_sim_bridge.labelling import LabelConfig, sample_candidates, select_fo
 from grasp_sim_bridge.objects import ObjectSpec, Split, object_by_name, objects_for_split
 from grasp_sim_bridge.records import Frame
 from grasp_sim_bridge.world import SimWorld, observation_hand_pose
+from grasp_sim_bridge.ycb import refuse_ycb_names, refuse_ycb_objects
 
 __all__ = [
     "CARD_NAME",
@@ -205,6 +207,25 @@ class ScenePlan:
         return self.objects[0]
 
 
+@functools.cache
+def _checked_pool(pool: tuple[ObjectSpec, ...]) -> tuple[ObjectSpec, ...]:
+    # The YCB benchmark objects are test objects only: no synthetic set may show them (checked once per pool).
+    refuse_ycb_objects(pool)
+    return pool
+
+
+def _generator_pool(split: Split) -> tuple[ObjectSpec, ...]:
+    return _checked_pool(objects_for_split(split))
+
+
+def _generator_specs(names: Sequence[str]) -> tuple[ObjectSpec, ...]:
+    """The catalogue entries of a plan's objects; YCB objects are refused by name before any lookup."""
+    refuse_ycb_names(names)
+    specs = tuple(object_by_name(name) for name in names)
+    refuse_ycb_objects(specs)
+    return specs
+
+
 def _primary_object(pool: Sequence[ObjectSpec], seed: int, index: int) -> ObjectSpec:
     # Every object once per pass, each pass in its own seeded order: even coverage at any size.
     lap, position = divmod(index, len(pool))
@@ -216,7 +237,7 @@ def plan_scene(config: GeneratorConfig, index: int) -> ScenePlan:
     """Scene ``index``'s objects, camera jitter and noise level; depends on nothing else."""
     if index < 0:
         raise InputError(f"scene index must be >= 0, got {index}")
-    pool = objects_for_split(config.split)
+    pool = _generator_pool(config.split)
     primary = _primary_object(pool, config.seed, index)
     rng = np.random.default_rng([config.seed + index, _SCENE_STREAM])
     names = [primary.name]
@@ -247,7 +268,7 @@ def view_hand_pose(sim: SimConfig, plan: ScenePlan) -> NDArray[np.float64]:
 
 def render_view(world: SimWorld, plan: ScenePlan) -> tuple[Frame, tuple[int, ...], tuple[ObjectSpec, ...]]:
     """Reset ``world`` to the plan's scene, move the camera to its view and render; ``(frame, bodies, specs)``."""
-    specs = tuple(object_by_name(name) for name in plan.objects)
+    specs = _generator_specs(plan.objects)
     scene = world.reset(seed=plan.seed, objects=specs)
     motion = world.move_hand_to(view_hand_pose(world.config, plan))
     if not motion.reached:

@@ -5,8 +5,10 @@ What counts (the convention of the pybullet grasping studies, SPEC §8):
   execute while an object was still on the table (a trial that could not run at all counts as one
   failed attempt too, with its error);
 - **single**: each trial is one scene with one object and exactly one attempt;
-- **clutter**: each trial is one scene with several objects, picked one after another until the table
-  is clear or the executor stops; an observation that finds nothing on a cleared table is no attempt;
+- **clutter**: each trial is one scene with several objects, picked one at a time while the simulator
+  still has an object on the table (:mod:`grasp_sim_bridge.pick_rounds`): every pick is an attempt, and
+  a cleared table ends the trial; a grasp still reported there is counted apart, as a false grasp on an
+  empty table, never as an attempt;
 - **success rate** = held picks / attempts; in clutter also the **clearance rate** = objects removed /
   objects placed.
 A pick is attributed to the object it lifted, else to the object nearest the fingertips when they
@@ -68,6 +70,8 @@ class TrialRecord:
     picks: tuple[PickRecord, ...]
     duration_s: float
     error: str = ""
+    false_empty_grasp: bool = False
+    cleared: bool = False
 
 
 @dataclass(frozen=True)
@@ -99,6 +103,8 @@ class TrialSummary:
     errors: int
     mean_trial_s: float
     rows: tuple[ObjectRow, ...]
+    cleared_tables: int = 0
+    false_empty_grasps: int = 0
 
     @property
     def success_rate(self) -> float:
@@ -128,13 +134,8 @@ def counted_attempts(trial: TrialRecord) -> list[PickRecord]:
             return [trial.picks[0]]
         reason = trial.error or "the executor reported no attempt"
         return [PickRecord(executed=False, success=False, detected=False, stage="trial", message=reason)]
-    counted = [pick for pick in trial.picks if pick.executed]
-    held = sum(pick.success for pick in counted)
-    remaining = held < len(trial.objects)
-    ended_unexecuted = bool(trial.picks) and not trial.picks[-1].executed
-    if remaining and ended_unexecuted:
-        counted.append(trial.picks[-1])
-    elif remaining and not trial.picks and trial.error:
+    counted = list(trial.picks)
+    if not counted and trial.error:
         counted.append(PickRecord(executed=False, success=False, detected=False, stage="trial", message=trial.error))
     return counted
 
@@ -169,6 +170,8 @@ def summarize(trials: Sequence[TrialRecord], scene: str) -> TrialSummary:
         errors=errors,
         mean_trial_s=mean_s,
         rows=rows,
+        cleared_tables=sum(trial.cleared for trial in trials),
+        false_empty_grasps=sum(trial.false_empty_grasp for trial in trials),
     )
 
 
@@ -192,7 +195,8 @@ def format_report(summary: TrialSummary) -> str:
     if summary.scene == "clutter":
         lines.append(
             f"clearance {summary.clearance_rate * _PERCENT:.1f}% ({summary.objects_cleared}/{summary.objects_placed} "
-            "objects removed)"
+            f"objects removed); false grasps on an empty table: {summary.false_empty_grasps} of "
+            f"{summary.cleared_tables} cleared table(s)"
         )
     return "\n".join(lines)
 
@@ -210,6 +214,8 @@ def summary_json(summary: TrialSummary, **extra: Any) -> dict[str, Any]:
         "objects_placed": summary.objects_placed,
         "objects_cleared": summary.objects_cleared,
         "clearance_rate": summary.clearance_rate,
+        "cleared_tables": summary.cleared_tables,
+        "false_empty_grasps": summary.false_empty_grasps,
         "errors": summary.errors,
         "mean_trial_s": summary.mean_trial_s,
         "objects": {row.name: {"attempts": row.attempts, "successes": row.successes} for row in summary.rows},

@@ -43,20 +43,24 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from aegdn_core.camera import xyz_quat_from_matrix
 from aegdn_interfaces.msg import PickAttempt
-from aegdn_interfaces.srv import PickObjects, ResetScene
+from aegdn_interfaces.srv import Detect, GetSceneObjects, PickObjects, ResetScene
 from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
+from grasp_sim_bridge.pick_rounds import DEFAULT_MAX_CONSECUTIVE_FAILURES, END_CLEARED, RoundRules, pick_until_done
 from grasp_sim_bridge.report import SCENES, PickRecord, Scene, TrialRecord, format_report, summarize, summary_json
 
 __all__ = [
     "REQUIRED_DISCOVERY_RANGE",
     "ChildProcesses",
+    "Interrupted",
     "NodeProcessError",
     "TrialOptions",
     "TrialRunner",
+    "child_env",
     "main",
     "node_commands",
     "parse_args",
     "pick_record",
+    "raise_interrupt",
 ]
 
 _LOG = logging.getLogger("trials")
@@ -65,6 +69,9 @@ REQUIRED_DISCOVERY_RANGE = "LOCALHOST"
 BASE_FRAME = "base_link"
 RESET_SERVICE = "/reset_scene"
 PICK_SERVICE = "/executor/pick"
+SCENE_OBJECTS_SERVICE = "/get_scene_objects"
+DETECT_SERVICE = "/detector/detect"
+DETECT_TIMEOUT_S = 10.0
 GRASPS_TOPIC = "/grasps"
 RESET_TIMEOUT_S = 60.0
 SELF_EXIT_GRACE_S = 5.0
@@ -102,6 +109,7 @@ class TrialOptions:
     scene: Scene = "single"
     objects: int = 4
     max_picks: int = 0
+    max_consecutive_failures: int = DEFAULT_MAX_CONSECUTIVE_FAILURES
     split: str = "test"
     weights: str = ""
     min_quality: float | None = None
@@ -152,6 +160,9 @@ def parse_args(argv: Sequence[str] | None = None) -> TrialOptions:
     parser.add_argument("--scene", choices=SCENES, default="single", help="one object per scene, or clutter")
     parser.add_argument("--objects", type=_positive_int, default=4, help="objects per clutter scene (default 4)")
     parser.add_argument("--max-picks", type=int, default=0, help="picks per clutter scene (default 2 x objects)")
+    parser.add_argument("--max-consecutive-failures", type=_positive_int, default=DEFAULT_MAX_CONSECUTIVE_FAILURES,
+                        help=f"clutter: end a scene after this many failed picks in a row "
+                             f"(default {DEFAULT_MAX_CONSECUTIVE_FAILURES})")  # fmt: skip
     parser.add_argument("--split", choices=("test", "train"), default="test", help="object split (default test)")
     parser.add_argument("--weights", default="", help="detector checkpoint (default: the shipped weights)")
     parser.add_argument(
@@ -176,6 +187,7 @@ def parse_args(argv: Sequence[str] | None = None) -> TrialOptions:
         scene=args.scene,
         objects=args.objects,
         max_picks=args.max_picks,
+        max_consecutive_failures=args.max_consecutive_failures,
         split=args.split,
         weights=args.weights,
         min_quality=args.min_quality,
@@ -341,15 +353,15 @@ class TrialRunner(Node):
         self._children = children
         self._reset: Client = self.create_client(ResetScene, RESET_SERVICE)
         self._pick: Client = self.create_client(PickObjects, PICK_SERVICE)
+        self._scene: Client = self.create_client(GetSceneObjects, SCENE_OBJECTS_SERVICE)
+        self._detect: Client = self.create_client(Detect, DETECT_SERVICE)
 
     def wait_until_ready(self) -> None:
-        """Wait for the bridge's and executor's services and the detector's grasps topic (or a child's death)."""
+        """Wait for the nodes' services and the detector's grasps topic (or a child's death)."""
         deadline = time.monotonic() + self._options.startup_timeout_s
-        waits = (
-            (f"service {RESET_SERVICE}", lambda: self._reset.service_is_ready()),
-            (f"service {PICK_SERVICE}", lambda: self._pick.service_is_ready()),
-            (f"publisher on {GRASPS_TOPIC}", lambda: self.count_publishers(GRASPS_TOPIC) > 0),
-        )
+        clients = (self._reset, self._pick, self._scene, self._detect)
+        waits = [(f"service {client.srv_name}", client.service_is_ready) for client in clients]
+        waits.append((f"publisher on {GRASPS_TOPIC}", lambda: self.count_publishers(GRASPS_TOPIC) > 0))
         for what, ready in waits:
             while not ready():
                 self._children.check()
@@ -369,6 +381,33 @@ class TrialRunner(Node):
                 return None
         return future.result()
 
+    def _answer(self, client: Client, request: Any, timeout_s: float) -> Any:
+        """The response, or :class:`NodeProcessError` when none came: the round cannot go on without it."""
+        response = self._call(client, request, timeout_s)
+        if response is None:
+            raise NodeProcessError(f"{client.srv_name} did not answer within {timeout_s:.0f} s")
+        return response
+
+    def scene_objects(self) -> GetSceneObjects.Response:
+        """What the simulator has on the table, has removed after held grasps, and has lost off the table."""
+        return self._answer(self._scene, GetSceneObjects.Request(), RESET_TIMEOUT_S)
+
+    def objects_left(self) -> int:
+        """Objects the simulator still has on the table."""
+        return len(self.scene_objects().on_table)
+
+    def reports_a_grasp(self) -> bool:
+        """Whether the detector reports a grasp above its threshold in the next frame set."""
+        response = self._answer(self._detect, Detect.Request(timeout_s=DETECT_TIMEOUT_S), RESET_TIMEOUT_S)
+        return bool(response.success and response.grasps.grasps)
+
+    def pick_once(self) -> tuple[PickRecord, PickAttempt | None]:
+        """One pick through the executor: the record, and the executor's own report of it when there is one."""
+        response = self._answer(self._pick, PickObjects.Request(max_picks=1), self._options.trial_timeout_s)
+        if not response.attempts:
+            return PickRecord(False, False, False, "pick", f"the executor made no attempt: {response.message}"), None
+        return pick_record(response.attempts[0]), response.attempts[0]
+
     def run_trial(self, index: int) -> TrialRecord:
         """Reset the scene of trial ``index`` and let the executor pick in it."""
         options = self._options
@@ -384,18 +423,27 @@ class TrialRunner(Node):
         if reset is None or not reset.success:
             return failed((), f"scene not reset: {'no answer' if reset is None else reset.message}")
         objects = tuple(str(name) for name in reset.object_names)
-        pick_request = PickObjects.Request(max_picks=options.picks_per_scene)
-        response = self._call(self._pick, pick_request, options.trial_timeout_s)
-        if response is None:
-            return failed(objects, f"the executor did not answer within {options.trial_timeout_s:.0f} s")
-        picks = tuple(pick_record(attempt) for attempt in response.attempts)
-        if not picks:
-            return failed(objects, f"the executor reported no attempt: {response.message}")
-        _LOG.info("trial %d (seed %d, %s): %s", index, seed, ", ".join(objects), response.message)
-        return TrialRecord(index, seed, options.scene, objects, picks, time.monotonic() - started)
+        if options.scene == "single":
+            pick_request = PickObjects.Request(max_picks=1)
+            response = self._call(self._pick, pick_request, options.trial_timeout_s)
+            if response is None:
+                return failed(objects, f"the executor did not answer within {options.trial_timeout_s:.0f} s")
+            picks = tuple(pick_record(attempt) for attempt in response.attempts)
+            if not picks:
+                return failed(objects, f"the executor reported no attempt: {response.message}")
+            _LOG.info("trial %d (seed %d, %s): %s", index, seed, ", ".join(objects), response.message)
+            return TrialRecord(index, seed, options.scene, objects, picks, time.monotonic() - started)
+        rules = RoundRules(options.picks_per_scene, options.max_consecutive_failures)
+        played = pick_until_done(lambda: self.pick_once()[0], self.objects_left, self.reports_a_grasp, rules)
+        held = sum(pick.success for pick in played.picks)
+        _LOG.info("trial %d (seed %d, %s): %d held of %d picks, %s%s", index, seed, ", ".join(objects), held,
+                  len(played.picks), played.end, "; a grasp reported on the cleared table" if played.false_empty_grasp
+                  else "")  # fmt: skip
+        return TrialRecord(index, seed, options.scene, objects, played.picks, time.monotonic() - started,
+                           false_empty_grasp=played.false_empty_grasp, cleared=played.end == END_CLEARED)  # fmt: skip
 
 
-class _Interrupted(KeyboardInterrupt):
+class Interrupted(KeyboardInterrupt):
     """Raised by the handlers of SIGINT, SIGTERM and SIGHUP; remembers which one arrived."""
 
     def __init__(self, signum: int) -> None:
@@ -403,11 +451,11 @@ class _Interrupted(KeyboardInterrupt):
         self.signum = signum
 
 
-def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
-    raise _Interrupted(signum)
+def raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    raise Interrupted(signum)
 
 
-def _child_env(options: TrialOptions, log_dir: Path) -> tuple[dict[str, str], int]:
+def child_env(options: TrialOptions, log_dir: Path) -> tuple[dict[str, str], int]:
     domain_id = options.domain_id if options.domain_id >= 0 else _DOMAIN_BASE + os.getpid() % _DOMAIN_SPAN
     env = dict(os.environ)
     env["ROS_DOMAIN_ID"] = str(domain_id)
@@ -469,14 +517,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_FAILED
     log_dir = Path(options.log_dir) if options.log_dir else Path(tempfile.mkdtemp(prefix="aegdn-trials-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    env, domain_id = _child_env(options, log_dir)
+    env, domain_id = child_env(options, log_dir)
     _LOG.info(
         "%d %s trial(s), seed %d, %s split, weights %s, ROS domain %d, logs in %s",
         options.trials, options.scene, options.seed, options.split, options.weights or "(shipped)", domain_id, log_dir,
     )  # fmt: skip
     # Installed explicitly: a shell starting this in the background leaves SIGINT ignored otherwise.
     for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(stop_signal, _raise_interrupt)
+        signal.signal(stop_signal, raise_interrupt)
     wall_started = time.monotonic()
     status = EXIT_OK
     signalled = False

@@ -2,14 +2,17 @@
 
 ``SimWorld`` owns its own ``BulletClient`` in DIRECT mode (no global pybullet state) and a seeded
 generator; every random choice of a scene comes from ``reset(seed=...)``, so a seed reproduces a
-scene. The robot's base frame is the world frame: ``panda_link0`` at the origin, standing on the
-tabletop at ``table_top_z_m``.
+scene; ``reset_benchmark`` builds the YCB benchmark scenes instead (see
+:mod:`grasp_sim_bridge.benchmark_scenes`). The robot's base frame is the world frame: ``panda_link0``
+at the origin, standing on the tabletop at ``table_top_z_m``.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
+from collections.abc import Sequence
 from types import TracebackType
 from typing import Any
 
@@ -21,13 +24,15 @@ from pybullet_utils import bullet_client
 
 from aegdn_core.errors import InputError
 from grasp_sim_bridge.arm import READY_JOINT_POSITIONS_RAD, PandaArm
+from grasp_sim_bridge.benchmark_scenes import BenchmarkSceneBuilder, check_benchmark_request
 from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
 from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.objects import PANDA_MAX_OPENING_M, ObjectSpec, Split, objects_for_split
 from grasp_sim_bridge.records import Frame, GraspOutcome, MotionResult, SceneInfo
 from grasp_sim_bridge.rendering import WristCamera
-from grasp_sim_bridge.scene import SceneBuilder
+from grasp_sim_bridge.scene import SceneBuilder, SceneObjects
 from grasp_sim_bridge.trial import judge_grasp, run_top_down_grasp
+from grasp_sim_bridge.ycb import load_ycb_objects
 
 __all__ = [
     "SimWorld",
@@ -41,6 +46,7 @@ _MOTION_TIMEOUT_S = 5.0
 _POSE_STREAM = 0
 _OBJECT_STREAM = 1
 _APPEARANCE_STREAM = 2
+_BENCHMARK_STREAM = 3
 
 
 def observation_hand_pose(config: SimConfig) -> NDArray[np.float64]:
@@ -74,15 +80,8 @@ class SimWorld:
         self._step_count = 0
         camera: WristCamera | None = None
         try:
-            self._client.setAdditionalSearchPath(pybullet_data.getDataPath())
-            self._client.setGravity(0.0, 0.0, -self._config.gravity_m_s2)
-            self._client.setPhysicsEngineParameter(
-                fixedTimeStep=self._config.time_step_s, numSolverIterations=self._config.solver_iterations
-            )
             camera = WristCamera(self._client, self._config)
-            self._scene = SceneBuilder(self._client, self._config, self._step)
-            robot = self._client.loadURDF(_PANDA_URDF, [0.0, 0.0, self._config.table_top_z_m], useFixedBase=True)
-            self._arm = PandaArm(self._client, robot, self._config, self._step)
+            self._load_physics()
             self._observation_q = self._solve_observation()
             self._arm.reset_joints(self._observation_q, PANDA_MAX_OPENING_M)
         except BaseException:
@@ -92,6 +91,18 @@ class SimWorld:
             self._connected = False
             raise
         self._camera = camera
+
+    def _load_physics(self) -> None:
+        """Settings, floor, table and robot: the state of a freshly built world."""
+        self._client.setAdditionalSearchPath(pybullet_data.getDataPath())
+        self._client.setGravity(0.0, 0.0, -self._config.gravity_m_s2)
+        self._client.setPhysicsEngineParameter(
+            fixedTimeStep=self._config.time_step_s, numSolverIterations=self._config.solver_iterations
+        )
+        self._scene = SceneBuilder(self._client, self._config, self._step)
+        robot = self._client.loadURDF(_PANDA_URDF, [0.0, 0.0, self._config.table_top_z_m], useFixedBase=True)
+        self._arm = PandaArm(self._client, robot, self._config, self._step)
+        self._benchmark = BenchmarkSceneBuilder(self._client, self._scene, self._config, self._step, robot)
 
     def _solve_observation(self) -> NDArray[np.float64]:
         q, position_m, orientation_rad = self._arm.solve_ik(
@@ -201,6 +212,57 @@ class SimWorld:
             specs=tuple(chosen),
             poses=tuple(self._scene.object_pose(body) for body in body_ids),
         )
+
+    def reset_benchmark(
+        self,
+        scenario: str,
+        object_names: Sequence[str],
+        seed: int,
+        objects_dir: str | os.PathLike[str] | None = None,
+    ) -> SceneInfo:
+        """New benchmark scene: ``scenario`` (isolated, packed, pile) of the YCB objects ``object_names``.
+
+        The objects come from ``objects_dir`` (default :func:`grasp_sim_bridge.ycb.default_ycb_dir`); see
+        :mod:`grasp_sim_bridge.benchmark_scenes` for the layouts. The physics is rebuilt from scratch first,
+        so a seed gives the same scene whatever the world did before. With appearance randomisation the
+        table and the untextured objects get random colours. An unusable request (scenario, names, folder)
+        raises :class:`InputError` and leaves the current scene as it was; an object that fails to load
+        raises it too and leaves an empty table. The scene's ``split`` is ``"custom"``.
+        """
+        if seed < 0:
+            raise InputError(f"seed must be >= 0, got {seed}")
+        names = list(object_names)
+        check_benchmark_request(scenario, names)
+        by_name = {obj.name: obj for obj in load_ycb_objects(objects_dir)}
+        chosen = [by_name[name] for name in names]
+        pose_rng = np.random.default_rng([seed, _BENCHMARK_STREAM])
+        self._rng = np.random.default_rng([seed, _APPEARANCE_STREAM])
+        # Bullet's contact order depends on which bodies were created and removed before, and a pile amplifies
+        # that into centimetres: rebuilt from scratch, a benchmark seed gives the same scene whatever came before.
+        self._client.resetSimulation()
+        self._load_physics()
+        self._arm.reset_joints(self._observation_q, PANDA_MAX_OPENING_M)
+        self._scene.paint_table(self._rng)
+        try:
+            body_ids = self._benchmark.build(scenario, chosen, pose_rng)
+        except InputError:
+            self._scene.clear()  # an empty table rather than half a scene
+            raise
+        for obj, body in zip(chosen, body_ids, strict=True):
+            # A texture is the object's own look; the others render in one flat colour, randomised like any object.
+            if not obj.textured:
+                self._scene.paint_object(body, self._rng)
+        return SceneInfo(
+            seed=seed,
+            split="custom",
+            body_ids=body_ids,
+            specs=tuple(obj.as_spec() for obj in chosen),
+            poses=tuple(self._scene.object_pose(body) for body in body_ids),
+        )
+
+    def scene_objects(self) -> SceneObjects:
+        """Names of the current scene's objects on the table, removed after grasps, and fallen off it."""
+        return self._scene.scene_objects()
 
     def _sample_objects(self, seed: int, n_objects: int, split: Split) -> tuple[ObjectSpec, ...]:
         pool = objects_for_split(split)

@@ -276,3 +276,65 @@ def test_the_default_parameters_make_a_valid_config() -> None:
 def test_an_unusable_parameter_is_refused_with_its_name(name: str, value: object, message: str) -> None:
     with pytest.raises(InputError, match=message):
         bridge_config_from_values({**DEFAULTS, name: value})
+
+
+def _ycb_dir_or_skip() -> None:
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[3].parent / "shared" / "objects" / "ycb"
+    if not folder.is_dir():
+        pytest.skip(f"the YCB objects are not at {folder} (../shared is absent)")
+
+
+PACKED_OBJECTS = ["YcbBanana", "YcbChipsCan", "YcbMustardBottle", "YcbTennisBall", "YcbPowerDrill"]
+
+
+def test_reset_scene_with_a_scenario_places_the_named_objects_on_the_table(recorder: Recorder) -> None:
+    from aegdn_interfaces.srv import GetSceneObjects
+
+    _ycb_dir_or_skip()
+    request = ResetScene.Request(seed=4, scenario="packed", objects=PACKED_OBJECTS)
+    response = recorder.call(ResetScene, "/reset_scene", request)
+    assert response.success, response.message
+    assert list(response.object_names) == PACKED_OBJECTS
+    assert "packed scenario" in response.message
+    objects = recorder.call(GetSceneObjects, "/get_scene_objects", GetSceneObjects.Request())
+    assert list(objects.on_table) == PACKED_OBJECTS
+    assert list(objects.removed) == []
+    assert list(objects.fallen) == []
+
+
+@pytest.mark.parametrize(
+    ("scenario", "objects", "message"),
+    [
+        ("heap", PACKED_OBJECTS, "unknown scenario 'heap'; choose one of isolated, packed, pile"),
+        ("packed", [], "packed takes exactly 5 object(s), got 0"),
+        ("isolated", ["YcbToaster"], "unknown benchmark object(s) YcbToaster"),
+        ("", ["YcbBanana"], "set scenario"),
+    ],
+)
+def test_reset_scene_refuses_an_unusable_scenario_with_the_reason(
+    recorder: Recorder, scenario: str, objects: list[str], message: str
+) -> None:
+    response = recorder.call(ResetScene, "/reset_scene", ResetScene.Request(seed=1, scenario=scenario, objects=objects))
+    assert not response.success
+    assert message in response.message
+    assert response.message.startswith("scene not reset: ")
+    assert "\n" not in response.message
+
+
+def test_get_scene_objects_lists_a_random_scene_too(recorder: Recorder) -> None:
+    from aegdn_interfaces.srv import GetSceneObjects
+
+    reset = recorder.call(ResetScene, "/reset_scene", ResetScene.Request(seed=5, object_count=2, split="test"))
+    assert reset.success, reset.message
+    objects = recorder.call(GetSceneObjects, "/get_scene_objects", GetSceneObjects.Request())
+    assert sorted([*objects.on_table, *objects.fallen]) == sorted(reset.object_names)
+    assert list(objects.removed) == []
+
+
+def test_the_ycb_dir_parameter_defaults_to_empty_and_must_be_a_string() -> None:
+    assert bridge_config_from_values(DEFAULTS).ycb_dir == ""
+    assert bridge_config_from_values({**DEFAULTS, "ycb_dir": "/data/ycb"}).ycb_dir == "/data/ycb"
+    with pytest.raises(InputError, match="parameter 'ycb_dir' must be a string"):
+        bridge_config_from_values({**DEFAULTS, "ycb_dir": 3})

@@ -298,3 +298,37 @@ def test_check_only_needs_a_set_made_with_the_same_settings(
         _check_settings(replace(TINY, seed=99), out)
     _check_settings(replace(TINY, scenes=50), out)
     assert main(["--out", str(tmp_path), "--scenes", "1", "--check-only", "--log-level", "ERROR"]) == 2
+
+
+def test_the_generators_object_lists_never_hold_ycb_objects() -> None:
+    from grasp_sim_bridge.ycb import YCB_OBJECT_NAMES, is_ycb_path
+
+    for split in ("train", "test"):
+        pool = objects_for_split(split)
+        assert not {spec.name for spec in pool} & set(YCB_OBJECT_NAMES)
+        assert not any(is_ycb_path(spec.urdf_path) for spec in pool)
+        config = replace(TINY, split=split)
+        planned = {name for index in range(len(pool)) for name in plan_scene(config, index).objects}
+        assert planned <= {spec.name for spec in pool}
+
+
+def test_a_plan_naming_a_ycb_object_is_refused_before_anything_is_built() -> None:
+    from grasp_sim_bridge.dataset_gen import render_view
+    from grasp_sim_bridge.world import SimWorld
+
+    plan = replace(plan_scene(TINY, 0), objects=("cube_small", "YcbBanana"))
+    with SimWorld(SimConfig(renderer="tiny")) as world:
+        with pytest.raises(InputError, match=r"YCB objects are test objects only.*YcbBanana"):
+            render_view(world, plan)
+        assert world.object_ids == ()
+
+
+def test_a_pool_holding_a_ycb_urdf_under_another_name_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    from grasp_sim_bridge import dataset_gen
+    from grasp_sim_bridge.objects import ObjectSpec
+    from grasp_sim_bridge.ycb import default_ycb_dir
+
+    disguised = ObjectSpec("random_999", str(default_ycb_dir() / "YcbPear" / "model.urdf"), 1.0, "train", (0.07,) * 3)
+    monkeypatch.setattr(dataset_gen, "objects_for_split", lambda split: (*objects_for_split(split), disguised))
+    with pytest.raises(InputError, match=r"test objects only.*random_999"):
+        plan_scene(TINY, 0)

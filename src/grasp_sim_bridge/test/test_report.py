@@ -50,9 +50,15 @@ def test_a_single_trial_that_could_not_run_is_a_failed_attempt_with_its_error() 
     assert (summary.attempts, summary.successes, summary.errors) == (1, 0, 1)
 
 
-def test_a_clutter_trial_that_clears_the_table_does_not_count_the_final_empty_look() -> None:
-    trial = clutter(0, ("duck", "mug"), (HELD, DROPPED, HELD, NOTHING))
+def test_a_clutter_trial_counts_every_pick_and_a_grasp_on_the_cleared_table_apart() -> None:
+    trial = TrialRecord(0, 0, "clutter", ("duck", "mug"), (HELD, DROPPED, HELD), 6.0,
+                        false_empty_grasp=True, cleared=True)  # fmt: skip
     assert counted_attempts(trial) == [HELD, DROPPED, HELD]
+    summary = summarize([trial, clutter(1, ("duck",), (DROPPED,))], "clutter")
+    assert (summary.attempts, summary.successes) == (4, 2)
+    assert (summary.false_empty_grasps, summary.cleared_tables) == (1, 1)
+    assert "false grasps on an empty table: 1 of 1 cleared table(s)" in format_report(summary)
+    assert summary_json(summary)["false_empty_grasps"] == 1
 
 
 def test_a_clutter_trial_that_stops_with_objects_left_counts_the_last_look_as_a_failure() -> None:

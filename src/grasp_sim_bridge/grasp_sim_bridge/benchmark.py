@@ -1,0 +1,444 @@
+"""The YCB grasping benchmark: isolated, packed and pile scenes, every predictor through the same nodes.
+
+  ros2 run grasp_sim_bridge benchmark --scenario {isolated,packed,pile,all} \\
+      --predictor {aegdn,grconvnet,blob,random,all} --rounds N --seed S [--json] [--out DIR]
+
+For each predictor it starts ``bridge``, ``detector`` (``model:=<predictor>``) and ``executor`` as
+processes, as ``trials`` does (a ROS domain of their own, loopback-only discovery), and plays every round
+of every chosen scenario with the same seeds, so all predictors meet the same scenes. The counting rules
+are :mod:`grasp_sim_bridge.benchmark_metrics`'s. Exit status: 0 when every round ran, 1 when a node died
+or a round could not run (the partial table is printed), 2 for unusable options or a missing objects
+folder or weights file, 130 on Ctrl-C (the partial table is printed too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import signal
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import Image
+from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
+
+from aegdn_core.errors import InputError
+from aegdn_core.predictors import default_grconvnet_weights_path
+from aegdn_interfaces.msg import PickAttempt
+from aegdn_interfaces.srv import ResetScene
+from aegdn_ros.conversions import color_to_rgb, time_to_ns
+from grasp_sim_bridge.benchmark_metrics import (
+    PREDICTOR_CHOICES,
+    SCENARIOS,
+    BenchmarkResult,
+    RoundRecord,
+    format_results,
+    results_json,
+    summarize_rounds,
+)
+from grasp_sim_bridge.benchmark_outputs import SheetEntry, write_outputs
+from grasp_sim_bridge.benchmark_scenes import PILE_EXCLUDED_OBJECTS, SCENARIO_OBJECT_COUNTS
+from grasp_sim_bridge.pick_rounds import DEFAULT_MAX_CONSECUTIVE_FAILURES, RoundRules, pick_until_done
+from grasp_sim_bridge.report import PickRecord
+from grasp_sim_bridge.trials import (
+    DEFAULT_MIN_QUALITY,
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    REQUIRED_DISCOVERY_RANGE,
+    RESET_TIMEOUT_S,
+    ChildProcesses,
+    NodeProcessError,
+    TrialOptions,
+    TrialRunner,
+    child_env,
+    node_commands,
+    raise_interrupt,
+)
+from grasp_sim_bridge.ycb import YCB_BENCHMARK_OBJECTS, default_ycb_dir, load_ycb_objects
+
+__all__ = [
+    "BenchmarkOptions",
+    "main",
+    "parse_args",
+    "round_plan",
+]
+
+_LOG = logging.getLogger("benchmark")
+
+EXIT_USAGE = 2
+COLOR_TOPIC = "/camera/color/image_raw"
+ALL = "all"
+DEFAULT_ATTEMPTS_PER_OBJECT = 3
+"""Isolated: attempts per object, as the published study (its 3 best grasps, tried until one holds)."""
+MAX_ATTEMPTS_PER_OBJECT_IN_CLUTTER = 3
+"""A bound on a clutter round: attempts never exceed this many per object presented."""
+KEPT_IMAGES = 30
+"""Colour frames kept for the picture sheet: the observation of the next attempt is among the newest."""
+PREDICTOR_DETECTOR_PARAMS: dict[str, tuple[str, ...]] = {"grconvnet": ("symmetry:=none",)}
+"""Each predictor as it was published: GR-ConvNet decodes one pass; the four-turn average is AE-GDN's own
+setting (the detector's default, which the other predictors ignore)."""
+_SCENARIO_SEED_STRIDE = 1_000_000
+_ROUND_SEED_STRIDE = 100
+
+
+@dataclass(frozen=True)
+class BenchmarkOptions:
+    """What to run: scenarios, predictors, rounds, seeds, and where the objects and outputs are."""
+
+    scenarios: tuple[str, ...] = SCENARIOS
+    predictors: tuple[str, ...] = PREDICTOR_CHOICES
+    rounds: int = 10
+    seed: int = 0
+    objects_dir: str = ""
+    objects: tuple[str, ...] = YCB_BENCHMARK_OBJECTS
+    attempts_per_object: int = DEFAULT_ATTEMPTS_PER_OBJECT
+    max_consecutive_failures: int = DEFAULT_MAX_CONSECUTIVE_FAILURES
+    min_quality: float = DEFAULT_MIN_QUALITY
+    aegdn_weights: str = ""
+    grconvnet_weights: str = ""
+    detector_params: tuple[str, ...] = ()
+    startup_timeout_s: float = 180.0
+    log_dir: str = ""
+    out: str = ""
+    json: bool = False
+    progress: bool = True
+
+    @property
+    def objects_folder(self) -> Path:
+        return Path(self.objects_dir) if self.objects_dir else default_ycb_dir()
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _choices(all_choices: tuple[str, ...]) -> Callable[[str], tuple[str, ...]]:
+    def parse(text: str) -> tuple[str, ...]:
+        if text == ALL:
+            return all_choices
+        names = tuple(name.strip() for name in text.split(","))
+        unknown = [name for name in names if name not in all_choices]
+        if unknown:
+            raise argparse.ArgumentTypeError(f"unknown {', '.join(unknown)}; choose from {', '.join(all_choices)}, all")
+        return names
+
+    return parse
+
+
+def parse_args(argv: Sequence[str] | None = None) -> BenchmarkOptions:
+    """Options from the command line; argparse exits with status 2 and one line on a bad one."""
+    parser = argparse.ArgumentParser(
+        prog="ros2 run grasp_sim_bridge benchmark",
+        description="The YCB grasping benchmark through the bridge, detector and executor nodes.",
+    )
+    parser.add_argument("--scenario", type=_choices(SCENARIOS), default=SCENARIOS,
+                        help=f"{', '.join(SCENARIOS)}, a comma-separated list, or all (default all)")
+    parser.add_argument("--predictor", type=_choices(PREDICTOR_CHOICES), default=PREDICTOR_CHOICES,
+                        help=f"{', '.join(PREDICTOR_CHOICES)}, a comma-separated list, or all (default all)")
+    parser.add_argument("--rounds", type=_positive_int, default=10,
+                        help="rounds per scenario (isolated: each round presents every object once); default 10")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the whole run (objects, poses, appearance)")
+    parser.add_argument("--objects-dir", default="", help=f"the YCB objects (default {default_ycb_dir()})")
+    parser.add_argument("--objects", type=_choices(YCB_BENCHMARK_OBJECTS), default=YCB_BENCHMARK_OBJECTS,
+                        help="the objects to use, comma-separated (default all 15 of the published list)")
+    parser.add_argument("--attempts-per-object", type=_positive_int, default=DEFAULT_ATTEMPTS_PER_OBJECT,
+                        help=f"isolated: attempts per object (default {DEFAULT_ATTEMPTS_PER_OBJECT})")
+    parser.add_argument("--max-consecutive-failures", type=_positive_int, default=DEFAULT_MAX_CONSECUTIVE_FAILURES,
+                        help=f"packed, pile: end a round after this many failures in a row "
+                             f"(default {DEFAULT_MAX_CONSECUTIVE_FAILURES}; VGN's protocol uses 2)")
+    parser.add_argument("--min-quality", type=float, default=DEFAULT_MIN_QUALITY,
+                        help=f"every predictor's quality threshold (default {DEFAULT_MIN_QUALITY}, the loop's)")
+    parser.add_argument("--weights", default="", help="AE-GDN checkpoint (default: the shipped weights)")
+    parser.add_argument("--grconvnet-weights", default="", help="GR-ConvNet state dict (default: the peer's)")
+    parser.add_argument("--detector-param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="passed to every detector")
+    parser.add_argument("--startup-timeout", type=float, default=180.0, help="seconds for the nodes to come up")
+    parser.add_argument("--log-dir", default="", help="folder for the nodes' output (default: a new temp folder)")
+    parser.add_argument("--out", default="", help="write attempts.jsonl, results.md, success_rates.png, sheet.png")
+    parser.add_argument("--json", action="store_true", help="end with one line of JSON")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)  # fmt: skip
+    if args.min_quality < 0.0:
+        parser.error(f"--min-quality must be >= 0, got {args.min_quality}")
+    return BenchmarkOptions(
+        scenarios=args.scenario,
+        predictors=args.predictor,
+        rounds=args.rounds,
+        seed=args.seed,
+        objects_dir=args.objects_dir,
+        objects=args.objects,
+        attempts_per_object=args.attempts_per_object,
+        max_consecutive_failures=args.max_consecutive_failures,
+        min_quality=args.min_quality,
+        aegdn_weights=args.weights,
+        grconvnet_weights=args.grconvnet_weights,
+        detector_params=tuple(args.detector_param),
+        startup_timeout_s=args.startup_timeout,
+        log_dir=args.log_dir,
+        out=args.out,
+        json=args.json,
+        progress=not args.no_progress,
+    )
+
+
+@dataclass(frozen=True)
+class PlannedRound:
+    """One scene to play: the same for every predictor of a run."""
+
+    scenario: str
+    index: int
+    seed: int
+    objects: tuple[str, ...]
+
+
+def round_plan(
+    scenario: str, rounds: int, seed: int, objects: Sequence[str] = YCB_BENCHMARK_OBJECTS
+) -> list[PlannedRound]:
+    """The scenes of ``rounds`` rounds of ``scenario`` under ``seed``; isolated rounds hold one scene per object.
+
+    Packed and pile scenes draw their objects from ``objects`` (piles without the excluded ones).
+    """
+    scenario_seed = seed + _SCENARIO_SEED_STRIDE * SCENARIOS.index(scenario)
+    plan: list[PlannedRound] = []
+    for index in range(rounds):
+        round_seed = scenario_seed + _ROUND_SEED_STRIDE * index
+        if scenario == "isolated":
+            plan += [
+                PlannedRound(scenario, index, round_seed + YCB_BENCHMARK_OBJECTS.index(name), (name,))
+                for name in objects
+            ]
+            continue
+        pool = [n for n in objects if not (scenario == "pile" and n in PILE_EXCLUDED_OBJECTS)]
+        picks = np.random.default_rng([seed, SCENARIOS.index(scenario), index]).choice(
+            len(pool), size=min(len(pool), SCENARIO_OBJECT_COUNTS[scenario]), replace=False
+        )
+        plan.append(PlannedRound(scenario, index, round_seed, tuple(pool[int(k)] for k in picks)))
+    return plan
+
+
+class BenchmarkRunner(TrialRunner):
+    """Plays rounds: reset a scene, ask the executor for one pick at a time, ask the bridge what is left."""
+
+    def __init__(self, options: BenchmarkOptions, predictor: str, children: ChildProcesses, context: Context) -> None:
+        super().__init__(_trial_options(options, predictor), children, context)
+        self._benchmark = options
+        self._images: deque[Image] = deque(maxlen=KEPT_IMAGES)
+        self._images_lock = threading.Lock()
+        if options.out:
+            self.create_subscription(Image, COLOR_TOPIC, self._on_image, qos_profile_sensor_data)
+
+    def _on_image(self, msg: Image) -> None:
+        with self._images_lock:
+            self._images.append(msg)
+
+    def image_at(self, stamp_ns: int) -> np.ndarray | None:
+        """The kept colour frame with this stamp, as RGB; None when it is gone or never came."""
+        with self._images_lock:
+            for msg in self._images:
+                if time_to_ns(msg.header.stamp) == stamp_ns:
+                    return color_to_rgb(msg)
+        return None
+
+    def play(self, planned: PlannedRound, predictor: str, sheet: list[SheetEntry]) -> RoundRecord:
+        """Reset the planned scene and pick in it until the scenario's rule ends the round."""
+        options = self._benchmark
+        request = ResetScene.Request(seed=planned.seed, scenario=planned.scenario, objects=list(planned.objects))
+        reset = self._answer(self._reset, request, RESET_TIMEOUT_S)
+        record = RoundRecord(planned.scenario, predictor, planned.index, planned.seed, planned.objects, (), (), (),
+                             end="not reset")  # fmt: skip
+        if not reset.success:
+            _LOG.warning("%s round %d (seed %d): %s", planned.scenario, planned.index, planned.seed, reset.message)
+            return dataclasses.replace(record, error=f"scene not reset: {reset.message}")
+        presented = tuple(str(name) for name in reset.object_names)
+        if planned.scenario == "isolated":
+            rules = RoundRules(options.attempts_per_object, options.attempts_per_object, stop_at_first_success=True)
+        else:
+            rules = RoundRules(MAX_ATTEMPTS_PER_OBJECT_IN_CLUTTER * len(presented), options.max_consecutive_failures)
+        first_view = [options.out != ""]
+
+        def pick_once() -> PickRecord:
+            record, attempt = self.pick_once()
+            if first_view[0] and attempt is not None:
+                first_view[0] = False
+                self._note_first_view(planned, predictor, attempt, sheet)
+            return record
+
+        played = pick_until_done(pick_once, self.objects_left, self.reports_a_grasp, rules)
+        final = self.scene_objects()
+        return dataclasses.replace(
+            record, objects=presented, attempts=played.picks, removed=tuple(str(n) for n in final.removed),
+            fallen=tuple(str(n) for n in final.fallen), end=played.end, false_empty_grasp=played.false_empty_grasp,
+        )  # fmt: skip
+
+    def _note_first_view(
+        self, planned: PlannedRound, predictor: str, attempt: PickAttempt, sheet: list[SheetEntry]
+    ) -> None:
+        rgb = self.image_at(time_to_ns(attempt.header.stamp))
+        if rgb is None:
+            return
+        g = attempt.grasp
+        grasp = (g.center_x_px, g.center_y_px, g.angle_rad, g.opening_width_px, g.jaw_size_px)
+        title = f"{predictor} {planned.scenario} {planned.index}" + (
+            f" {planned.objects[0]}" if planned.scenario == "isolated" else ""
+        )
+        sheet.append(SheetEntry(title, rgb, grasp if attempt.candidates else None))
+
+
+@dataclass
+class _Progress:
+    rounds: list[RoundRecord] = field(default_factory=list)
+    sheet: list[SheetEntry] = field(default_factory=list)
+    startup_s: list[float] = field(default_factory=list)
+
+
+def _trial_options(options: BenchmarkOptions, predictor: str) -> TrialOptions:
+    detector = [f"model:={predictor}", *PREDICTOR_DETECTOR_PARAMS.get(predictor, ()), *options.detector_params]
+    weights = {"aegdn": options.aegdn_weights, "grconvnet": options.grconvnet_weights}.get(predictor, "")
+    bridge = (f"ycb_dir:={options.objects_folder}", f"seed:={options.seed}")
+    return TrialOptions(
+        scene="single", weights=weights, min_quality=options.min_quality, bridge_params=bridge,
+        detector_params=tuple(detector), startup_timeout_s=options.startup_timeout_s,
+        max_consecutive_failures=options.max_consecutive_failures,
+    )  # fmt: skip
+
+
+def _plans(options: BenchmarkOptions) -> list[PlannedRound]:
+    return [
+        planned
+        for scenario in options.scenarios
+        for planned in round_plan(scenario, options.rounds, options.seed, options.objects)
+    ]
+
+
+def _run_predictor(
+    options: BenchmarkOptions, predictor: str, env: dict[str, str], domain_id: int, log_dir: Path,
+    progress: _Progress, bar: tqdm,
+) -> None:  # fmt: skip
+    predictor_logs = log_dir / predictor
+    predictor_logs.mkdir(parents=True, exist_ok=True)
+    with ChildProcesses(env, predictor_logs) as children:
+        started = time.monotonic()
+        for name, command in node_commands(_trial_options(options, predictor)).items():
+            children.start(name, command)
+        context = Context()
+        rclpy.init(context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        executor = SingleThreadedExecutor(context=context)
+        runner = BenchmarkRunner(options, predictor, children, context)
+        executor.add_node(runner)
+        spinner = threading.Thread(target=executor.spin, name="spin", daemon=True)
+        spinner.start()
+        try:
+            runner.wait_until_ready()
+            progress.startup_s.append(time.monotonic() - started)
+            _LOG.info("%s: nodes ready after %.1f s", predictor, progress.startup_s[-1])
+            for planned in _plans(options):
+                progress.rounds.append(runner.play(planned, predictor, progress.sheet))
+                done = [r for r in progress.rounds if r.predictor == predictor]
+                held = sum(a.success for r in done for a in r.attempts)
+                bar.set_postfix(predictor=predictor, held=f"{held}/{sum(len(r.attempts) for r in done)}", refresh=False)
+                bar.update()
+        finally:
+            executor.shutdown()
+            runner.destroy_node()
+            rclpy.try_shutdown(context=context)
+            spinner.join(timeout=10.0)
+
+
+def check_inputs(options: BenchmarkOptions) -> None:
+    """Raise :class:`InputError` with one line for a missing objects folder or weights file."""
+    load_ycb_objects(options.objects_folder)
+    for predictor, weights in (("aegdn", options.aegdn_weights), ("grconvnet", options.grconvnet_weights)):
+        if predictor in options.predictors and weights and not Path(weights).is_file():
+            raise InputError(f"{predictor} weights file {weights} does not exist")
+    if "grconvnet" in options.predictors and not options.grconvnet_weights:
+        default = default_grconvnet_weights_path()
+        if not default.is_file():
+            raise InputError(f"GR-ConvNet weights {default} are missing (pass --grconvnet-weights)")
+
+
+def _results(options: BenchmarkOptions, rounds: Sequence[RoundRecord]) -> list[BenchmarkResult]:
+    return [
+        summarize_rounds(rounds, scenario, predictor)
+        for scenario in options.scenarios
+        for predictor in options.predictors
+        if any(r.scenario == scenario and r.predictor == predictor for r in rounds)
+    ]
+
+
+def _write(line: str) -> None:
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the benchmark and print its tables; see the module docstring for the exit status."""
+    options = parse_args(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="[benchmark] %(message)s", stream=sys.stderr)
+    if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != REQUIRED_DISCOVERY_RANGE:
+        _LOG.error("refusing to run: ROS_AUTOMATIC_DISCOVERY_RANGE must be LOCALHOST (source scripts/env.sh)")
+        return EXIT_USAGE
+    try:
+        check_inputs(options)
+    except InputError as err:
+        _LOG.error("%s", err)
+        return EXIT_USAGE
+    log_dir = Path(options.log_dir) if options.log_dir else Path(tempfile.mkdtemp(prefix="aegdn-benchmark-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    env, domain_id = child_env(TrialOptions(), log_dir)
+    plans = _plans(options)
+    _LOG.info(
+        "%s x %s, %d round(s) each (%d scenes per predictor), seed %d, objects %s, ROS domain %d, logs in %s",
+        ",".join(options.scenarios), ",".join(options.predictors), options.rounds, len(plans), options.seed,
+        options.objects_folder, domain_id, log_dir,
+    )  # fmt: skip
+    for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(stop_signal, raise_interrupt)
+    started = time.monotonic()
+    status = EXIT_OK
+    progress = _Progress()
+    bar = tqdm(total=len(plans) * len(options.predictors), unit="scene", file=sys.stderr, disable=not options.progress)
+    try:
+        with bar, logging_redirect_tqdm():
+            for predictor in options.predictors:
+                _run_predictor(options, predictor, env, domain_id, log_dir, progress, bar)
+    except NodeProcessError as err:
+        _LOG.error("%s", err)
+        status = EXIT_FAILED
+    except KeyboardInterrupt:
+        status = EXIT_INTERRUPTED
+        _LOG.warning("interrupted: every node was stopped; the table holds the rounds played so far")
+    finally:
+        for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(stop_signal, signal.SIG_IGN)
+    if status == EXIT_OK and any(r.error for r in progress.rounds):
+        status = EXIT_FAILED
+    results = _results(options, progress.rounds)
+    wall_s = time.monotonic() - started
+    _write(format_results(results))
+    _write(f"{len(progress.rounds)} scene(s) in {wall_s / 60:.1f} min; node output in {log_dir}")
+    if options.out:
+        written = write_outputs(Path(options.out), results, progress.rounds, progress.sheet)
+        _write("wrote " + ", ".join(str(p) for p in written))
+    if options.json:
+        _write(json.dumps(results_json(results, options.seed, wall_s=wall_s, completed=status == EXIT_OK)))
+    return status

@@ -1,0 +1,112 @@
+"""``ros2 run grasp_sim_bridge benchmark``: options, the plan of scenes, refusals, one round of each scenario."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from grasp_sim_bridge.benchmark import main, parse_args, round_plan
+from grasp_sim_bridge.benchmark_scenes import PILE_EXCLUDED_OBJECTS
+from grasp_sim_bridge.ycb import YCB_BENCHMARK_OBJECTS, default_ycb_dir
+
+BENCHMARK_TIMEOUT_S = 900.0
+ISOLATED_OBJECTS = ("YcbBanana", "YcbMustardBottle")
+HAVE_YCB = (default_ycb_dir() / YCB_BENCHMARK_OBJECTS[0] / "model.urdf").is_file()
+needs_ycb = pytest.mark.skipif(not HAVE_YCB, reason=f"the YCB objects are not at {default_ycb_dir()}")
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [["--scenario", "kitchen"], ["--predictor", "oracle"], ["--rounds", "0"], ["--min-quality", "-1"],
+     ["--scenario", "packed,shelf"]],
+)  # fmt: skip
+def test_unusable_options_exit_with_status_2_and_one_line(bad: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as raised:
+        parse_args(bad)
+    assert raised.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("ros2 run grasp_sim_bridge benchmark: error:")
+
+
+def test_all_means_every_scenario_and_predictor_and_a_list_picks_some() -> None:
+    options = parse_args([])
+    assert options.scenarios == ("isolated", "packed", "pile")
+    assert options.predictors == ("aegdn", "grconvnet", "blob", "random")
+    picked = parse_args(["--scenario", "pile,packed", "--predictor", "blob"])
+    assert (picked.scenarios, picked.predictors) == (("pile", "packed"), ("blob",))
+
+
+def _errors(caplog: pytest.LogCaptureFixture) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+
+
+def test_a_missing_objects_folder_is_named_in_one_line_with_status_2(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    missing = tmp_path / "no_objects_here"
+    assert main(["--objects-dir", str(missing), "--predictor", "blob", "--no-progress"]) == 2
+    (error,) = _errors(caplog)
+    assert str(missing) in error
+    assert "\n" not in error
+
+
+@needs_ycb
+def test_a_missing_weights_file_is_refused_with_status_2(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    assert main(["--predictor", "grconvnet", "--grconvnet-weights", str(tmp_path / "gone.safetensors")]) == 2
+    (error,) = _errors(caplog)
+    assert "gone.safetensors" in error
+
+
+def test_the_plan_is_the_same_scenes_under_a_seed_and_other_scenes_under_another() -> None:
+    for scenario in ("isolated", "packed", "pile"):
+        assert round_plan(scenario, 3, seed=5) == round_plan(scenario, 3, seed=5)
+        assert round_plan(scenario, 3, seed=5) != round_plan(scenario, 3, seed=6)
+
+
+def test_a_chosen_subset_of_objects_is_all_a_plan_uses() -> None:
+    subset = ("YcbBanana", "YcbPear", "YcbScissors", "YcbTennisBall", "YcbChipsCan", "YcbHammer")
+    assert {p.objects[0] for p in round_plan("isolated", 1, 0, subset)} == set(subset)
+    assert all(set(p.objects) <= set(subset) for p in round_plan("packed", 5, 0, subset))
+    assert parse_args(["--objects", "YcbPear,YcbBanana"]).objects == ("YcbPear", "YcbBanana")
+
+
+def test_isolated_rounds_present_every_listed_object_once() -> None:
+    plan = round_plan("isolated", 2, seed=0)
+    assert [p.objects[0] for p in plan if p.index == 1] == list(YCB_BENCHMARK_OBJECTS)
+    assert len({p.seed for p in plan}) == len(plan), "every scene has its own seed"
+
+
+def test_piles_never_hold_the_excluded_objects_and_packed_scenes_hold_five_distinct_ones() -> None:
+    for planned in round_plan("pile", 20, seed=1):
+        assert len(set(planned.objects)) == 5
+        assert not set(planned.objects) & PILE_EXCLUDED_OBJECTS
+    assert all(len(set(p.objects)) == 5 for p in round_plan("packed", 20, seed=1))
+
+
+@pytest.mark.slow
+@needs_ycb
+@pytest.mark.parametrize("scenario", ["isolated", "packed", "pile"])
+def test_one_round_with_the_blob_predictor_runs_through_the_nodes(scenario: str, tmp_path: Path) -> None:
+    assert os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") == "LOCALHOST"
+    command = ["ros2", "run", "grasp_sim_bridge", "benchmark", "--scenario", scenario, "--predictor", "blob",
+               "--rounds", "1", "--seed", "11", "--json", "--no-progress", "--log-dir", str(tmp_path / "logs"),
+               "--out", str(tmp_path / "out")]  # fmt: skip
+    if scenario == "isolated":
+        command += ["--attempts-per-object", "1", "--objects", ",".join(ISOLATED_OBJECTS)]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=BENCHMARK_TIMEOUT_S, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    data = json.loads(result.stdout.strip().splitlines()[-1])
+    (entry,) = data["results"]
+    scenes = len(ISOLATED_OBJECTS) if scenario == "isolated" else 1
+    assert (entry["scenario"], entry["predictor"], entry["rounds"]) == (scenario, "blob", scenes)
+    assert entry["objects_presented"] == (len(ISOLATED_OBJECTS) if scenario == "isolated" else 5)
+    assert entry["attempts"] >= 1
+    assert 0 <= entry["successes"] <= entry["attempts"]
+    assert entry["objects_removed"] == entry["successes"], "every held grasp takes its object off the table"
+    lines = (tmp_path / "out" / "attempts.jsonl").read_text().splitlines()
+    assert len(lines) == entry["rounds"]
+    assert (tmp_path / "out" / "success_rates.png").stat().st_size > 0
+    assert "| " + scenario + " | blob |" in (tmp_path / "out" / "results.md").read_text()
