@@ -24,6 +24,7 @@ from typing import Self
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from torch import nn
 
 from aegdn_core.backends import BackendKind, Precision, make_backend
 from aegdn_core.camera import (
@@ -51,6 +52,7 @@ __all__ = [
     "GraspDetector",
     "GraspPredictor",
     "ImageGrasps",
+    "NetworkPredictor",
     "default_weights_path",
 ]
 
@@ -242,7 +244,96 @@ class GraspPredictor(abc.ABC):
         return GraspCandidate(grasp, z, in_camera, in_base)
 
 
-class GraspDetector(GraspPredictor):
+class NetworkPredictor(GraspPredictor):
+    """A network that emits the four grasp maps: a backend, the config's symmetry averaging, maps decoded to
+    peaks. Subclasses say where the network looks (:meth:`crop_for`) and what it is fed (:meth:`network_input`).
+
+    The symmetry setting applies to every network alike, so a comparison with the node's default
+    averages all of them; set it to ``none`` to run a peer exactly as published.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        config: DetectorConfig | None = None,
+        device: str = "cpu",
+        backend: BackendKind = "fused",
+        precision: Precision = "fp32",
+        weights_path: Path | None = None,
+        *,
+        input_shape: tuple[int, int] | None = None,
+    ) -> None:
+        """``input_shape`` is (channels, side) of the network's input; by default ``model.config``'s
+        ``in_channels`` and ``input_size`` (every network of the package has such a config)."""
+        super().__init__(config)
+        self.device = torch.device(device)
+        self.model: nn.Module = model.to(self.device).eval()
+        if input_shape is None:
+            input_shape = (int(model.config.in_channels), int(model.config.input_size))
+        self.in_channels, self.input_size = input_shape
+        self.weights_path = weights_path
+        example_shape = (self.in_channels, self.input_size, self.input_size)
+        self.backend = make_backend(self.model, backend, precision, self.device, example_shape=example_shape)
+
+    @abc.abstractmethod
+    def crop_for(self, depth_m: NDArray[np.floating], intrinsics: CameraIntrinsics) -> CropResize:
+        """Where in the frame the network looks."""
+
+    @abc.abstractmethod
+    def network_input(
+        self, rgb: NDArray[np.uint8] | None, depth_m: NDArray[np.floating], crop: CropResize
+    ) -> NDArray[np.float32]:
+        """The ``[C, S, S]`` input of ``crop``."""
+
+    def decoding(self) -> PostprocessConfig:
+        """How the maps become grasps: the config's post-processing unless a network decodes otherwise."""
+        return self.config.postprocess
+
+    def warm_up(self) -> None:
+        """Run the network once on zeros, as detection runs it (one copy per symmetry): its first pass is
+        several times slower (kernel selection, allocations; a compiled backend compiles for each batch
+        size), and a live node would skip the camera frames queued behind it."""
+        shape = (1, self.in_channels, self.input_size, self.input_size)
+        symmetric_forward(self.backend, torch.zeros(shape, device=self.device), symmetries(self.config.symmetry))
+
+    def predict_maps(self, network_input: NDArray[np.float32]) -> tuple[NDArray[np.float32], ...]:
+        """The four raw output maps ``[S, S]`` (quality, cos 2θ, sin 2θ, width) of one ``[C, S, S]`` input."""
+        batch = torch.from_numpy(np.ascontiguousarray(network_input))[None].to(self.device)
+        outputs = symmetric_forward(self.backend, batch, symmetries(self.config.symmetry))
+        return tuple(o[0, 0].float().cpu().numpy() for o in outputs)
+
+    def image_grasps(
+        self,
+        rgb: NDArray[np.uint8] | None,
+        depth_m: NDArray[np.floating],
+        intrinsics: CameraIntrinsics,
+    ) -> ImageGrasps:
+        """Crop, prepare, run the network, decode its peaks into image pixels."""
+        started = time.perf_counter()
+        crop = self.crop_for(depth_m, intrinsics)
+        network_input = self.network_input(rgb, depth_m, crop)
+        prepared = time.perf_counter()
+        maps = self.predict_maps(network_input)
+        inferred = time.perf_counter()
+        decoding = self.decoding()
+        decoded = decode_maps(*maps, config=decoding)
+        grasps = grasps_from_decoded(decoded, decoding, crop)
+        finished = time.perf_counter()
+        return ImageGrasps(
+            grasps=tuple(grasps),
+            quality_map=decoded.quality,
+            crop=crop,
+            preprocess_s=prepared - started,
+            inference_s=inferred - prepared,
+            postprocess_s=finished - inferred,
+        )
+
+    def _runs_on(self) -> str:
+        weights = self.weights_path if self.weights_path is not None else "given in memory"
+        return f"weights {weights}, {self.backend.name} on {self.device}, symmetry {self.config.symmetry}"
+
+
+class GraspDetector(NetworkPredictor):
     """AE-GDN plus pre- and post-processing; owns the model and the device it runs on.
 
     ``backend`` and ``precision`` choose how the network runs (:func:`aegdn_core.backends.make_backend`):
@@ -262,13 +353,9 @@ class GraspDetector(GraspPredictor):
         *,
         weights_path: Path | None = None,
     ) -> None:
-        super().__init__(config)
+        super().__init__(model, config, device, backend, precision, weights_path,
+                         input_shape=(model_config.in_channels, model_config.input_size))  # fmt: skip
         self.model_config = model_config
-        self.weights_path = weights_path
-        self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
-        example_shape = (model_config.in_channels, model_config.input_size, model_config.input_size)
-        self.backend = make_backend(self.model, backend, precision, self.device, example_shape=example_shape)
 
     @classmethod
     def from_checkpoint(
@@ -296,47 +383,18 @@ class GraspDetector(GraspPredictor):
     def describe(self) -> str:
         """AE-GDN's input, size, weights and how it runs."""
         model = self.model_config
-        weights = self.weights_path if self.weights_path is not None else "given in memory"
         return (
             f"AE-GDN ({model.modality}, {model.input_size} px input, {model.dense_layers} dense layers), "
-            f"weights {weights}, {self.backend.name} on {self.device}, symmetry {self.config.symmetry}"
+            + self._runs_on()
         )
 
-    def warm_up(self) -> None:
-        """Run the network once on zeros, as detection runs it (one copy per symmetry): its first pass is
-        several times slower (kernel selection, allocations; a compiled backend compiles for each batch
-        size), and a live node would skip the camera frames queued behind it."""
-        shape = (1, self.model_config.in_channels, self.model_config.input_size, self.model_config.input_size)
-        symmetric_forward(self.backend, torch.zeros(shape, device=self.device), symmetries(self.config.symmetry))
-
-    def predict_maps(self, network_input: NDArray[np.float32]) -> tuple[NDArray[np.float32], ...]:
-        """The four raw output maps ``[S, S]`` (quality, cos 2θ, sin 2θ, width) of one ``[C, S, S]`` input."""
-        batch = torch.from_numpy(np.ascontiguousarray(network_input))[None].to(self.device)
-        outputs = symmetric_forward(self.backend, batch, symmetries(self.config.symmetry))
-        return tuple(o[0, 0].float().cpu().numpy() for o in outputs)
-
-    def image_grasps(
-        self,
-        rgb: NDArray[np.uint8] | None,
-        depth_m: NDArray[np.floating],
-        intrinsics: CameraIntrinsics,
-    ) -> ImageGrasps:
-        """AE-GDN's stage: crop, prepare the input as in training, run the network, decode its peaks."""
-        started = time.perf_counter()
+    def crop_for(self, depth_m: NDArray[np.floating], intrinsics: CameraIntrinsics) -> CropResize:
+        """The config's crop (the weights' trained crop by default), resized to the network's input."""
         height, width = np.shape(depth_m)
-        crop = self.config.crop_for(height, width, self.model_config.input_size)
-        network_input = prepare_input(rgb, depth_m, crop, self.model_config.modality)
-        prepared = time.perf_counter()
-        maps = self.predict_maps(network_input)
-        inferred = time.perf_counter()
-        decoded = decode_maps(*maps, config=self.config.postprocess)
-        grasps = grasps_from_decoded(decoded, self.config.postprocess, crop)
-        finished = time.perf_counter()
-        return ImageGrasps(
-            grasps=tuple(grasps),
-            quality_map=decoded.quality,
-            crop=crop,
-            preprocess_s=prepared - started,
-            inference_s=inferred - prepared,
-            postprocess_s=finished - inferred,
-        )
+        return self.config.crop_for(height, width, self.model_config.input_size)
+
+    def network_input(
+        self, rgb: NDArray[np.uint8] | None, depth_m: NDArray[np.floating], crop: CropResize
+    ) -> NDArray[np.float32]:
+        """The input prepared exactly as in training."""
+        return prepare_input(rgb, depth_m, crop, self.model_config.modality)

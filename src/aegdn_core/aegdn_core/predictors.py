@@ -22,24 +22,21 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import cv2
 import numpy as np
-import torch
 from numpy.typing import NDArray
-from torch import nn
 
-from aegdn_core.backends import BackendKind, Precision, make_backend
+from aegdn_core.backends import BackendKind, Precision
 from aegdn_core.baseline import BlobGraspConfig, blob_grasp
 from aegdn_core.camera import CameraIntrinsics
 from aegdn_core.errors import InputError
 from aegdn_core.grasp import DetectedGrasp, GraspRectangle, rectangle_corners
-from aegdn_core.peers import GGCNN, GRConvNet, load_ggcnn_weights, load_grconvnet_peer
-from aegdn_core.pipeline import DetectorConfig, GraspDetector, GraspPredictor, ImageGrasps
-from aegdn_core.postprocess import PostprocessConfig, decode_maps, grasps_from_decoded
+from aegdn_core.peers import GRConvNet, load_ggcnn_weights, load_grconvnet_peer
+from aegdn_core.pipeline import DetectorConfig, GraspDetector, GraspPredictor, ImageGrasps, NetworkPredictor
+from aegdn_core.postprocess import PostprocessConfig
 from aegdn_core.preprocess import CropResize, center_crop, prepare_input
-from aegdn_core.symmetry import symmetric_forward, symmetries
 
 __all__ = [
     "CORNELL_METRES_PER_PX",
@@ -165,88 +162,7 @@ def _marked_quality_map(crop: CropResize, grasps: tuple[DetectedGrasp, ...]) -> 
     return quality
 
 
-class _NetworkPredictor(GraspPredictor):
-    """A peer network run like AE-GDN: a backend, the config's symmetry averaging, maps decoded to peaks.
-
-    The symmetry setting applies to every network alike, so a comparison with the node's default
-    averages all of them; set it to ``none`` to run a peer exactly as published.
-    """
-
-    def __init__(
-        self,
-        model: GRConvNet | GGCNN,
-        config: DetectorConfig | None,
-        device: str,
-        backend: BackendKind,
-        precision: Precision,
-        weights_path: Path | None,
-    ) -> None:
-        super().__init__(config)
-        self.device = torch.device(device)
-        self.model: nn.Module = model.to(self.device).eval()
-        self.in_channels = model.config.in_channels
-        self.input_size = model.config.input_size
-        self.weights_path = weights_path
-        example_shape = (self.in_channels, self.input_size, self.input_size)
-        self.backend = make_backend(self.model, backend, precision, self.device, example_shape=example_shape)
-
-    @abc.abstractmethod
-    def crop_for(self, depth_m: NDArray[np.floating], intrinsics: CameraIntrinsics) -> CropResize:
-        """Where in the frame the network looks."""
-
-    @abc.abstractmethod
-    def network_input(
-        self, rgb: NDArray[np.uint8] | None, depth_m: NDArray[np.floating], crop: CropResize
-    ) -> NDArray[np.float32]:
-        """The ``[C, S, S]`` input of ``crop``."""
-
-    def decoding(self) -> PostprocessConfig:
-        """How the maps become grasps: the config's post-processing unless a network decodes otherwise."""
-        return self.config.postprocess
-
-    def warm_up(self) -> None:
-        """One pass on zeros, batched as detection batches it (see ``GraspDetector.warm_up``)."""
-        shape = (1, self.in_channels, self.input_size, self.input_size)
-        symmetric_forward(self.backend, torch.zeros(shape, device=self.device), symmetries(self.config.symmetry))
-
-    def predict_maps(self, network_input: NDArray[np.float32]) -> tuple[NDArray[np.float32], ...]:
-        """The four raw output maps ``[S, S]`` (quality, cos 2θ, sin 2θ, width) of one ``[C, S, S]`` input."""
-        batch = torch.from_numpy(np.ascontiguousarray(network_input))[None].to(self.device)
-        outputs = symmetric_forward(self.backend, batch, symmetries(self.config.symmetry))
-        return tuple(o[0, 0].float().cpu().numpy() for o in outputs)
-
-    def image_grasps(
-        self,
-        rgb: NDArray[np.uint8] | None,
-        depth_m: NDArray[np.floating],
-        intrinsics: CameraIntrinsics,
-    ) -> ImageGrasps:
-        """Crop, prepare, run the network, decode its peaks into image pixels."""
-        started = time.perf_counter()
-        crop = self.crop_for(depth_m, intrinsics)
-        network_input = self.network_input(rgb, depth_m, crop)
-        prepared = time.perf_counter()
-        maps = self.predict_maps(network_input)
-        inferred = time.perf_counter()
-        decoding = self.decoding()
-        decoded = decode_maps(*maps, config=decoding)
-        grasps = grasps_from_decoded(decoded, decoding, crop)
-        finished = time.perf_counter()
-        return ImageGrasps(
-            grasps=tuple(grasps),
-            quality_map=decoded.quality,
-            crop=crop,
-            preprocess_s=prepared - started,
-            inference_s=inferred - prepared,
-            postprocess_s=finished - inferred,
-        )
-
-    def _runs_on(self) -> str:
-        weights = self.weights_path if self.weights_path is not None else "given in memory"
-        return f"weights {weights}, {self.backend.name} on {self.device}, symmetry {self.config.symmetry}"
-
-
-class GRConvNetPredictor(_NetworkPredictor):
+class GRConvNetPredictor(NetworkPredictor):
     """GR-ConvNet (Kumra et al., 2020) as its authors run it, at the pixel scale of its training data.
 
     The crop's side follows the camera: :func:`grconvnet_crop_side_px` from ``fx`` and the scene's
@@ -260,16 +176,8 @@ class GRConvNetPredictor(_NetworkPredictor):
     into 0°.
     """
 
-    def __init__(
-        self,
-        model: GRConvNet,
-        config: DetectorConfig | None = None,
-        device: str = "cpu",
-        backend: BackendKind = "fused",
-        precision: Precision = "fp32",
-        weights_path: Path | None = None,
-    ) -> None:
-        super().__init__(model, config, device, backend, precision, weights_path)
+    def __init__(self, model: GRConvNet, *args: Any, **kwargs: Any) -> None:
+        super().__init__(model, *args, **kwargs)
         self.channels = model.config.channels
 
     def describe(self) -> str:
@@ -305,7 +213,7 @@ class GRConvNetPredictor(_NetworkPredictor):
         )
 
 
-class GGCNNPredictor(_NetworkPredictor):
+class GGCNNPredictor(NetworkPredictor):
     """Our GG-CNN (Morrison et al., 2018) on depth, cropped and decoded exactly as AE-GDN is.
 
     Its weights are ours to train (none are published in our format), on our maps: the width map is
@@ -328,7 +236,37 @@ class GGCNNPredictor(_NetworkPredictor):
         return prepare_input(rgb, depth_m, crop, "depth")
 
 
-class BlobPredictor(GraspPredictor):
+class _GeometricPredictor(GraspPredictor):
+    """A predictor without a network: it looks at the depth of the config's crop at full resolution (so its
+    pixels are image pixels) and returns at most a grasp or a few; its quality map is zero with each grasp's
+    rectangle filled, so the debug image still shows where the grasp is."""
+
+    @abc.abstractmethod
+    def choose(
+        self, window: NDArray[np.floating], crop: CropResize, intrinsics: CameraIntrinsics
+    ) -> tuple[DetectedGrasp, ...]:
+        """Grasps in image pixels from ``window``, the crop's depth (metres)."""
+
+    def image_grasps(
+        self,
+        rgb: NDArray[np.uint8] | None,
+        depth_m: NDArray[np.floating],
+        intrinsics: CameraIntrinsics,
+    ) -> ImageGrasps:
+        """The crop's depth, the subclass's choice, the marked map."""
+        started = time.perf_counter()
+        height, width = np.shape(depth_m)
+        crop = _native_crop(self.config, height, width)
+        window = _window(np.asarray(depth_m), crop)
+        prepared = time.perf_counter()
+        grasps = self.choose(window, crop, intrinsics)
+        inferred = time.perf_counter()
+        quality_map = _marked_quality_map(crop, grasps)
+        finished = time.perf_counter()
+        return ImageGrasps(grasps, quality_map, crop, prepared - started, inferred - prepared, finished - inferred)
+
+
+class BlobPredictor(_GeometricPredictor):
     """The geometric grasp of :func:`aegdn_core.baseline.blob_grasp` on the config's crop, not resized.
 
     One grasp of quality 1 on the largest blob standing ``min_height_m`` above the support, or none
@@ -348,30 +286,18 @@ class BlobPredictor(GraspPredictor):
             f"support in the crop, grasped across its minor axis, margin {self.blob_config.margin_px:.0f} px)"
         )
 
-    def image_grasps(
-        self,
-        rgb: NDArray[np.uint8] | None,
-        depth_m: NDArray[np.floating],
-        intrinsics: CameraIntrinsics,
-    ) -> ImageGrasps:
+    def choose(
+        self, window: NDArray[np.floating], crop: CropResize, intrinsics: CameraIntrinsics
+    ) -> tuple[DetectedGrasp, ...]:
         """The blob's grasp in image pixels, or none."""
-        started = time.perf_counter()
-        height, width = np.shape(depth_m)
-        crop = _native_crop(self.config, height, width)
-        window = _window(np.asarray(depth_m), crop)
-        prepared = time.perf_counter()
         found = blob_grasp(window, self.blob_config)
-        inferred = time.perf_counter()
-        grasps: tuple[DetectedGrasp, ...] = ()
-        if found.quality > 0.0:
-            x, y = crop.to_image(found.rectangle.center_x, found.rectangle.center_y)
-            grasps = (DetectedGrasp(dataclasses.replace(found.rectangle, center_x=x, center_y=y), 1.0),)
-        quality_map = _marked_quality_map(crop, grasps)
-        finished = time.perf_counter()
-        return ImageGrasps(grasps, quality_map, crop, prepared - started, inferred - prepared, finished - inferred)
+        if found.quality <= 0.0:
+            return ()
+        x, y = crop.to_image(found.rectangle.center_x, found.rectangle.center_y)
+        return (DetectedGrasp(dataclasses.replace(found.rectangle, center_x=x, center_y=y), 1.0),)
 
 
-class RandomPredictor(GraspPredictor):
+class RandomPredictor(_GeometricPredictor):
     """The floor: one grasp at a uniformly random valid-depth pixel of the config's crop.
 
     Angle uniform in ``[-pi/2, pi/2)``; opening ``opening_m`` at that pixel's depth
@@ -398,32 +324,20 @@ class RandomPredictor(GraspPredictor):
             f"{self.opening_m:.3f} m opening, seed {self.seed})"
         )
 
-    def image_grasps(
-        self,
-        rgb: NDArray[np.uint8] | None,
-        depth_m: NDArray[np.floating],
-        intrinsics: CameraIntrinsics,
-    ) -> ImageGrasps:
-        """The next random grasp, in image pixels."""
-        started = time.perf_counter()
-        height, width = np.shape(depth_m)
-        crop = _native_crop(self.config, height, width)
-        window = _window(np.asarray(depth_m), crop)
+    def choose(
+        self, window: NDArray[np.floating], crop: CropResize, intrinsics: CameraIntrinsics
+    ) -> tuple[DetectedGrasp, ...]:
+        """The next random grasp, in image pixels; none without valid depth."""
         rows, columns = np.nonzero(np.isfinite(window) & (window > 0))
-        prepared = time.perf_counter()
-        grasps: tuple[DetectedGrasp, ...] = ()
-        if rows.size:
-            chosen = int(self._generator.integers(rows.size))
-            angle_rad = float(self._generator.uniform(-math.pi / 2, math.pi / 2))
-            row, column = int(rows[chosen]), int(columns[chosen])
-            opening_px = self.opening_m * intrinsics.fx / float(window[row, column])
-            x, y = crop.to_image(float(column), float(row))
-            jaw_px = opening_px * self.config.postprocess.jaw_to_opening_ratio
-            grasps = (DetectedGrasp(GraspRectangle(x, y, angle_rad, opening_px, jaw_px), 1.0),)
-        inferred = time.perf_counter()
-        quality_map = _marked_quality_map(crop, grasps)
-        finished = time.perf_counter()
-        return ImageGrasps(grasps, quality_map, crop, prepared - started, inferred - prepared, finished - inferred)
+        if not rows.size:
+            return ()
+        chosen = int(self._generator.integers(rows.size))
+        angle_rad = float(self._generator.uniform(-math.pi / 2, math.pi / 2))
+        row, column = int(rows[chosen]), int(columns[chosen])
+        opening_px = self.opening_m * intrinsics.fx / float(window[row, column])
+        x, y = crop.to_image(float(column), float(row))
+        jaw_px = opening_px * self.config.postprocess.jaw_to_opening_ratio
+        return (DetectedGrasp(GraspRectangle(x, y, angle_rad, opening_px, jaw_px), 1.0),)
 
 
 def make_predictor(
