@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import signal
 import subprocess
 from pathlib import Path
 
@@ -110,3 +112,31 @@ def test_one_round_with_the_blob_predictor_runs_through_the_nodes(scenario: str,
     assert len(lines) == entry["rounds"]
     assert (tmp_path / "out" / "success_rates.png").stat().st_size > 0
     assert "| " + scenario + " | blob |" in (tmp_path / "out" / "results.md").read_text()
+
+
+@pytest.mark.slow
+@needs_ycb
+def test_ctrl_c_stops_the_nodes_and_prints_the_partial_table(tmp_path: Path) -> None:
+    command = ["ros2", "run", "grasp_sim_bridge", "benchmark", "--scenario", "isolated", "--predictor", "blob",
+               "--rounds", "5", "--json", "--no-progress", "--log-dir", str(tmp_path)]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    try:
+        assert process.stderr is not None
+        for line in process.stderr:
+            lines.append(line)
+            if "nodes ready" in line:
+                break
+        assert any("nodes ready" in line for line in lines), "".join(lines)
+        process.send_signal(signal.SIGINT)
+        stdout, rest = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 130, "".join(lines) + rest
+    assert "| scenario | predictor |" in stdout
+    assert json.loads(stdout.strip().splitlines()[-1])["completed"] is False
+    pids = [int(m) for m in re.findall(r"\(pid (\d+)\)", "".join(lines))]
+    assert len(pids) == 3
+    assert not [pid for pid in pids if Path(f"/proc/{pid}").exists()], "a node outlived Ctrl-C"
