@@ -39,6 +39,7 @@ from aegdn_core.camera import (
 from aegdn_core.checkpoint import load_checkpoint
 from aegdn_core.errors import InputError
 from aegdn_core.grasp import DetectedGrasp
+from aegdn_core.grasp_checks import GraspCheckConfig, apply_grasp_checks
 from aegdn_core.model import AEGDN, ModelConfig
 from aegdn_core.postprocess import PostprocessConfig, decode_maps, grasps_from_decoded
 from aegdn_core.preprocess import CropResize, center_crop, crop_from_roi, prepare_input
@@ -77,6 +78,8 @@ class DetectorConfig:
     or the largest centred square for weights that do not say; ``roi_xywh`` (x, y, width, height), when
     given, overrides the centred crop with the largest square centred in that region. ``symmetry`` is
     the set of turned and mirrored copies of each view whose maps are averaged (:mod:`aegdn_core.symmetry`).
+    ``checks`` tests each grasp's finger pads and support against the depth image
+    (:mod:`aegdn_core.grasp_checks`; off by default, as in the paper's evaluation).
     """
 
     crop_size_px: int = 0
@@ -85,6 +88,7 @@ class DetectorConfig:
     depth_radius_px: int = DEFAULT_DEPTH_RADIUS_PX
     postprocess: PostprocessConfig = field(default_factory=PostprocessConfig)
     symmetry: SymmetrySet = DEFAULT_SYMMETRY
+    checks: GraspCheckConfig = field(default_factory=GraspCheckConfig)
 
     def __post_init__(self) -> None:
         symmetries(self.symmetry)  # raises InputError for an unknown set
@@ -209,18 +213,44 @@ class GraspPredictor(abc.ABC):
             )
         found = self.image_grasps(rgb, depth, intrinsics)
         located_from = time.perf_counter()
-        candidates = tuple(
-            self._locate(g, depth, intrinsics, T_base_camera, base_frame, camera_frame) for g in found.grasps
-        )
+        candidates = [self._locate(g, depth, intrinsics, T_base_camera, base_frame, camera_frame) for g in found.grasps]
+        if self.config.checks.active and candidates:
+            candidates = self._checked(candidates, depth, intrinsics, T_base_camera, base_frame, camera_frame)
         locating_s = time.perf_counter() - located_from
         return Detection(
-            candidates=candidates,
+            candidates=tuple(candidates),
             quality_map=found.quality_map,
             crop=found.crop,
             preprocess_s=found.preprocess_s,
             inference_s=found.inference_s,
             postprocess_s=found.postprocess_s + locating_s,
         )
+
+    def _checked(
+        self,
+        candidates: list[GraspCandidate],
+        depth_m: NDArray[np.floating],
+        intrinsics: CameraIntrinsics,
+        T_base_camera: NDArray[np.floating] | None,
+        base_frame: str,
+        camera_frame: str,
+    ) -> list[GraspCandidate]:
+        """The candidates after the pad and support checks: rejected ones lose their pose and say why,
+        down-weighted ones are located with their new quality; usable ones first, best first."""
+        checked = apply_grasp_checks(
+            [c.image for c in candidates], depth_m, intrinsics, self.config.checks, [c.depth_m for c in candidates]
+        )
+        result: list[GraspCandidate] = []
+        for candidate, verdict in zip(candidates, checked, strict=True):
+            if candidate.in_camera is None:
+                result.append(candidate)
+            elif verdict.rejected:
+                result.append(GraspCandidate(candidate.image, candidate.depth_m, None, None, verdict.reason))
+            elif verdict.grasp.quality != candidate.image.quality:
+                result.append(self._locate(verdict.grasp, depth_m, intrinsics, T_base_camera, base_frame, camera_frame))
+            else:
+                result.append(candidate)
+        return sorted(result, key=lambda c: (c.in_camera is None, -c.image.quality))
 
     def _locate(
         self,

@@ -26,6 +26,7 @@ from rclpy.node import Node
 from aegdn_core.backends import BACKENDS, PRECISIONS
 from aegdn_core.camera import matrix_from_xyz_quat
 from aegdn_core.errors import InputError
+from aegdn_core.grasp_checks import COLLISION_MODES, GraspCheckConfig
 from aegdn_core.model import INPUT_SIZE_MULTIPLE_PX, ModelConfig
 from aegdn_core.pipeline import DetectorConfig, default_weights_path
 from aegdn_core.postprocess import PostprocessConfig
@@ -202,6 +203,18 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
         integer_range=(0, _MAX_INPUT_SIZE_PX // 2, 1),
     ),
     ParameterSpec(
+        "collision_check",
+        GraspCheckConfig().collision,
+        "Test each grasp's two finger pads (commanded opening, Panda pad size) against the depth image down to the "
+        "grasp depth: off, reject a grasp whose pad would land on something taller, or downweight its quality.",
+        constraints=" or ".join(COLLISION_MODES),
+    ),
+    ParameterSpec(
+        "require_support",
+        GraspCheckConfig().require_support,
+        "Reject a grasp with nothing standing above the table (the fitted support plane) between its fingers.",
+    ),
+    ParameterSpec(
         "sync_slop",
         0.03,
         "Colour and depth images pair up when their stamps differ by at most this many seconds.",
@@ -296,6 +309,8 @@ class DetectorNodeConfig:
     max_grasps: int
     min_peak_distance_px: int
     ignore_border_px: int
+    collision_check: str
+    require_support: bool
     sync_slop_s: float
     qos_depth: int
     qos_reliability: str
@@ -344,6 +359,10 @@ class DetectorNodeConfig:
                 max_grasps=self.max_grasps,
                 min_peak_distance_px=self.min_peak_distance_px,
                 ignore_border_px=self.ignore_border_px,
+            ),
+            checks=GraspCheckConfig(
+                collision=self.collision_check,  # type: ignore[arg-type]  # read_choice keeps it to COLLISION_MODES
+                require_support=self.require_support,
             ),
         )
 
@@ -460,6 +479,8 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         max_grasps=_integer(values, "max_grasps"),
         min_peak_distance_px=_integer(values, "min_peak_distance"),
         ignore_border_px=_integer(values, "ignore_border"),
+        collision_check=read_choice(values, "collision_check", COLLISION_MODES),
+        require_support=read_flag(values, "require_support"),
         sync_slop_s=_number(values, "sync_slop"),
         qos_depth=_integer(values, "qos_depth"),
         qos_reliability=read_choice(values, "qos_reliability", QOS_RELIABILITIES),

@@ -1,0 +1,488 @@
+"""Geometric checks of a candidate grasp against the depth image, for a camera looking down at a support plane.
+
+The network scores a grasp from what it sees at the grasp; it does not know where the fingers go. These
+checks put the gripper's two finger pads into the image and ask two questions of the depth there:
+
+- **collision**: would a pad, on its way down to the closing depth, land on something taller than the
+  fingertips (a neighbouring object, the rim of a bowl)?
+- **support**: is there anything between the fingers at all, or would they close on bare table?
+
+Heights are measured from the dominant plane of the scene (:func:`support_plane`), fitted robustly, so a
+tilted table or a camera that is not straight above it changes nothing.
+
+Conventions are those of :mod:`aegdn_core.grasp`: pixel ``(x, y)`` is column ``x``, row ``y``; the grasp axis
+(the closing direction) is ``(cos a, -sin a)`` in pixels because image y points down and angles are
+counter-clockwise on screen. Lengths are metres; metres become pixels with ``fx / depth_at_centre_m``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal, get_args
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from aegdn_core.camera import DEFAULT_DEPTH_RADIUS_PX, CameraIntrinsics, robust_depth_m
+from aegdn_core.errors import InputError
+from aegdn_core.grasp import DetectedGrasp
+
+__all__ = [
+    "COLLISION_MODES",
+    "CheckedGrasp",
+    "CollisionMode",
+    "GraspCheckConfig",
+    "GraspFootprint",
+    "GraspVerdict",
+    "GripperGeometry",
+    "SupportPlane",
+    "apply_grasp_checks",
+    "check_grasp",
+    "grasp_footprint",
+    "support_plane",
+]
+
+_LOG = logging.getLogger(__name__)
+
+CollisionMode = Literal["off", "reject", "downweight"]
+COLLISION_MODES: tuple[str, ...] = get_args(CollisionMode)
+
+_FILL_SHIFT_BITS = 4
+"""cv2.fillPoly takes integer vertices; 4 fractional bits keep the footprints' sub-pixel positions."""
+_MIN_NORMAL_NORM = 1e-12
+"""Below this the three sampled points are (nearly) collinear and define no plane."""
+
+
+@dataclass(frozen=True, eq=False)
+class SupportPlane:
+    """The support plane in the camera's optical frame: points ``p`` on it satisfy ``normal · p + offset_m = 0``.
+
+    ``normal`` ``[3]`` is a unit vector pointing from the plane towards the camera, so ``offset_m`` is the
+    camera's distance from the plane and ``normal · p + offset_m`` is the height of ``p`` above it.
+    ``inlier_fraction`` is the share of the sampled valid points that lie on the plane.
+    Equality is identity: an element-wise array comparison has no single truth value.
+    """
+
+    normal: NDArray[np.float64]
+    offset_m: float
+    inlier_fraction: float
+
+    def __post_init__(self) -> None:
+        normal = np.array(self.normal, dtype=np.float64).reshape(3)
+        normal.setflags(write=False)
+        object.__setattr__(self, "normal", normal)
+
+    def height_map(self, depth_m: NDArray[np.floating], intrinsics: CameraIntrinsics) -> NDArray[np.float64]:
+        """Height ``[H, W]`` of every pixel's point above the plane, metres, positive towards the camera.
+
+        NaN where the depth is invalid (not finite or not positive).
+        """
+        depth = _checked_depth(depth_m, intrinsics)
+        rows, columns = np.indices(depth.shape, dtype=np.float64)
+        valid = np.isfinite(depth) & (depth > 0.0)
+        z = np.where(valid, depth, np.nan)
+        # normal · (x, y, z) with x, y from the pinhole model, written out to avoid an [H, W, 3] array.
+        heights = z * (
+            self.normal[0] * (columns - intrinsics.cx) / intrinsics.fx
+            + self.normal[1] * (rows - intrinsics.cy) / intrinsics.fy
+            + self.normal[2]
+        )
+        return heights + self.offset_m
+
+
+def _checked_depth(depth_m: NDArray[np.floating], intrinsics: CameraIntrinsics) -> NDArray[np.float64]:
+    depth = np.asarray(depth_m, dtype=np.float64)
+    if depth.shape != (intrinsics.height, intrinsics.width):
+        raise InputError(
+            f"depth image must be [{intrinsics.height}, {intrinsics.width}] to match the camera, "
+            f"got shape {list(depth.shape)}"
+        )
+    return depth
+
+
+def _sampled_points(depth: NDArray[np.float64], intrinsics: CameraIntrinsics, stride_px: int) -> NDArray[np.float64]:
+    """Valid pixels on a ``stride_px`` grid, deprojected to ``[N, 3]`` camera points."""
+    rows, columns = np.mgrid[0 : depth.shape[0] : stride_px, 0 : depth.shape[1] : stride_px]
+    z = depth[rows, columns]
+    valid = np.isfinite(z) & (z > 0.0)
+    z, rows, columns = z[valid], rows[valid], columns[valid]
+    return np.stack(
+        [(columns - intrinsics.cx) * z / intrinsics.fx, (rows - intrinsics.cy) * z / intrinsics.fy, z], axis=1
+    )
+
+
+def _least_squares_plane(points: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    """Unit normal (towards the camera at the origin) and offset of the plane closest to ``points``."""
+    centroid = points.mean(axis=0)
+    # The direction of least spread of the centred points is the plane's normal.
+    normal = np.linalg.svd(points - centroid, full_matrices=False)[2][-1]
+    offset = -float(normal @ centroid)
+    if offset < 0.0:  # the camera (origin) must be on the positive side
+        normal, offset = -normal, -offset
+    return normal, offset
+
+
+def support_plane(
+    depth_m: NDArray[np.floating],
+    intrinsics: CameraIntrinsics,
+    *,
+    inlier_threshold_m: float = 0.004,
+    iterations: int = 200,
+    stride_px: int = 4,
+    max_points: int = 4000,
+    min_points: int = 200,
+    seed: int = 0,
+) -> SupportPlane | None:
+    """The dominant plane of the scene (the table), by RANSAC over deprojected, subsampled valid pixels.
+
+    Written here because none of our dependencies (NumPy, SciPy, OpenCV) fits a dominant 3-D plane robustly.
+    Valid pixels on a ``stride_px`` grid are deprojected; at most ``max_points`` of them are drawn; each of
+    ``iterations`` random triples proposes a plane and the one with the most points within
+    ``inlier_threshold_m`` wins; the plane is then refitted by least squares to its inliers, twice. The draws
+    come from ``seed``, so one depth image always gives the same plane. None when fewer than ``min_points``
+    valid points are sampled or fewer than ``min_points`` lie on the best plane.
+    """
+    depth = _checked_depth(depth_m, intrinsics)
+    if not (inlier_threshold_m > 0.0 and math.isfinite(inlier_threshold_m)):
+        raise InputError(f"inlier_threshold_m must be finite and positive, got {inlier_threshold_m}")
+    if iterations < 1 or stride_px < 1 or max_points < 3 or min_points < 3:
+        raise InputError("iterations and stride_px must be >= 1, max_points and min_points >= 3")
+    points = _sampled_points(depth, intrinsics, stride_px)
+    if len(points) < min_points:
+        _LOG.debug("only %d valid points sampled, %d needed for a support plane", len(points), min_points)
+        return None
+    rng = np.random.default_rng(seed)
+    if len(points) > max_points:
+        points = points[rng.choice(len(points), size=max_points, replace=False)]
+
+    # All hypotheses at once: [iterations, 3 points, 3 coordinates].
+    triples = points[rng.integers(0, len(points), size=(iterations, 3))]
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    norms = np.linalg.norm(normals, axis=1)
+    proper = norms > _MIN_NORMAL_NORM
+    normals[proper] /= norms[proper, None]
+    offsets = -np.einsum("ij,ij->i", normals, triples[:, 0])
+    inlier_counts = (np.abs(points @ normals.T + offsets) < inlier_threshold_m).sum(axis=0)
+    inlier_counts[~proper] = -1
+    best = int(np.argmax(inlier_counts))  # ties go to the first draw: deterministic
+    inliers = np.abs(points @ normals[best] + offsets[best]) < inlier_threshold_m
+
+    for _ in range(2):  # refit on the inliers, then take the inliers of the refitted plane
+        if inliers.sum() < min_points:
+            _LOG.debug("best plane holds %d points, %d needed", int(inliers.sum()), min_points)
+            return None
+        normal, offset = _least_squares_plane(points[inliers])
+        inliers = np.abs(points @ normal + offset) < inlier_threshold_m
+    return SupportPlane(normal=normal, offset_m=offset, inlier_fraction=float(inliers.mean()))
+
+
+def _require(condition: bool, owner: str, name: str, requirement: str, value: object) -> None:
+    if not condition:
+        raise InputError(f"{owner}.{name} must be {requirement}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class GripperGeometry:
+    """The parallel-jaw gripper, metres. Defaults: the Franka Panda hand and our executor's settings.
+
+    ``max_opening_m`` 0.08 (Panda stroke) and ``opening_margin_m`` 0.01 (added to the grasp's opening
+    before the descent, capped at the maximum) and ``grasp_depth_offset_m`` 0.02 (how far below the
+    detected surface the fingertips close) are those of ``aegdn_ros.pick_planning.PickConfig``;
+    ``pad_width_m`` 0.02 (along the jaw edge) and ``pad_thickness_m`` 0.01 (along the closing line) are
+    the Panda finger pads, approximately.
+    """
+
+    max_opening_m: float = 0.08
+    opening_margin_m: float = 0.01
+    pad_width_m: float = 0.02
+    pad_thickness_m: float = 0.01
+    grasp_depth_offset_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ("max_opening_m", "pad_width_m", "pad_thickness_m"):
+            value = getattr(self, name)
+            _require(math.isfinite(value) and value > 0.0, "GripperGeometry", name, "finite and positive", value)
+        # Zero is meaningful for these two, as in PickConfig: no margin, close at the surface.
+        for name in ("opening_margin_m", "grasp_depth_offset_m"):
+            value = getattr(self, name)
+            _require(math.isfinite(value) and value >= 0.0, "GripperGeometry", name, "finite and >= 0", value)
+
+
+@dataclass(frozen=True)
+class GraspCheckConfig:
+    """Which checks run and their thresholds (metres, fractions in ``[0, 1]``).
+
+    ``collision``: ``"off"``; ``"reject"`` drops a grasp whose pad collides; ``"downweight"`` keeps it with
+    its quality times ``downweight_factor``. ``require_support`` drops grasps with nothing between the
+    fingers. A pad pixel collides when it is more than ``clearance_m`` above the fingertips; a pad collides
+    when more than ``max_colliding_fraction`` of its valid pixels do. A closing region is supported when at
+    least ``min_support_fraction`` of its valid pixels stand more than ``min_object_height_m`` above the table.
+    """
+
+    collision: CollisionMode = "off"
+    downweight_factor: float = 0.5
+    require_support: bool = False
+    clearance_m: float = 0.005
+    min_object_height_m: float = 0.008
+    min_support_fraction: float = 0.05
+    max_colliding_fraction: float = 0.02
+    gripper: GripperGeometry = field(default_factory=GripperGeometry)
+
+    def __post_init__(self) -> None:
+        owner = "GraspCheckConfig"
+        _require(self.collision in COLLISION_MODES, owner, "collision", f"one of {COLLISION_MODES}", self.collision)
+        factor = self.downweight_factor
+        _require(math.isfinite(factor) and 0.0 < factor < 1.0, owner, "downweight_factor", "in (0, 1)", factor)
+        _require(isinstance(self.require_support, bool), owner, "require_support", "a bool", self.require_support)
+        for name in ("clearance_m", "min_object_height_m"):
+            value = getattr(self, name)
+            _require(math.isfinite(value) and value >= 0.0, owner, name, "finite and >= 0", value)
+        for name in ("min_support_fraction", "max_colliding_fraction"):
+            value = getattr(self, name)
+            _require(0.0 <= value <= 1.0, owner, name, "in [0, 1]", value)  # NaN fails too
+        _require(isinstance(self.gripper, GripperGeometry), owner, "gripper", "a GripperGeometry", self.gripper)
+
+    @property
+    def active(self) -> bool:
+        """Whether any check is on; when not, :func:`apply_grasp_checks` touches nothing."""
+        return self.collision != "off" or self.require_support
+
+
+@dataclass(frozen=True, eq=False)
+class GraspFootprint:
+    """Where the gripper meets the image for one grasp: polygons ``[4, 2]`` of ``(x, y)`` pixels.
+
+    ``pads[0]`` lies on the −axis side of the centre, ``pads[1]`` on the +axis side (the side of
+    ``rectangle_corners``' corners 1 and 2); ``closing_region`` is the rectangle between them.
+    """
+
+    pads: tuple[NDArray[np.float64], NDArray[np.float64]]
+    closing_region: NDArray[np.float64]
+    commanded_opening_m: float
+    px_per_m: float
+
+
+def _oriented_rectangle(
+    centre: NDArray[np.float64], axis: NDArray[np.float64], along_px: float, across_px: float
+) -> NDArray[np.float64]:
+    across = np.array([-axis[1], axis[0]])
+    half_along, half_across = axis * along_px / 2, across * across_px / 2
+    return np.stack(
+        [
+            centre - half_along - half_across,
+            centre + half_along - half_across,
+            centre + half_along + half_across,
+            centre - half_along + half_across,
+        ]
+    )
+
+
+def _check_centre_depth(depth_at_centre_m: float) -> None:
+    if not (math.isfinite(depth_at_centre_m) and depth_at_centre_m > 0.0):
+        raise InputError(f"depth_at_centre_m must be finite and positive, got {depth_at_centre_m}")
+
+
+def grasp_footprint(
+    grasp: DetectedGrasp, depth_at_centre_m: float, intrinsics: CameraIntrinsics, gripper: GripperGeometry
+) -> GraspFootprint:
+    """The two pad footprints and the closing region of ``grasp`` seen at ``depth_at_centre_m``.
+
+    The gripper opens to ``min(max_opening_m, opening + opening_margin_m)`` (as the executor commands);
+    each pad is ``pad_thickness_m`` along the axis by ``pad_width_m`` across it, just outside that opening.
+    The closing region is the opening by the pad width: what the pads sweep as they close.
+    """
+    _check_centre_depth(depth_at_centre_m)
+    rect = grasp.rectangle
+    px_per_m = intrinsics.fx / depth_at_centre_m
+    commanded_m = min(gripper.max_opening_m, max(0.0, rect.opening_px / px_per_m) + gripper.opening_margin_m)
+    commanded_px = commanded_m * px_per_m
+    thickness_px = gripper.pad_thickness_m * px_per_m
+    width_px = gripper.pad_width_m * px_per_m
+    axis = np.array([math.cos(rect.angle_rad), -math.sin(rect.angle_rad)])
+    centre = np.array([rect.center_x, rect.center_y])
+    pad_offset = axis * (commanded_px / 2 + thickness_px / 2)
+    pads = (
+        _oriented_rectangle(centre - pad_offset, axis, thickness_px, width_px),
+        _oriented_rectangle(centre + pad_offset, axis, thickness_px, width_px),
+    )
+    closing = _oriented_rectangle(centre, axis, commanded_px, width_px)
+    return GraspFootprint(pads=pads, closing_region=closing, commanded_opening_m=commanded_m, px_per_m=px_per_m)
+
+
+def _heights_inside(heights: NDArray[np.float64], polygon: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The valid (finite) heights of the pixels inside ``polygon``; pixels off the image are left out."""
+    rows, columns = heights.shape
+    x0 = max(math.floor(polygon[:, 0].min()), 0)
+    x1 = min(math.ceil(polygon[:, 0].max()), columns - 1)
+    y0 = max(math.floor(polygon[:, 1].min()), 0)
+    y1 = min(math.ceil(polygon[:, 1].max()), rows - 1)
+    if x0 > x1 or y0 > y1:
+        return np.empty(0)
+    # Rasterise in a window around the polygon only: a full-image mask per pad would cost 300k pixels.
+    mask = np.zeros((y1 - y0 + 1, x1 - x0 + 1), np.uint8)
+    vertices = np.round((polygon - [x0, y0]) * (1 << _FILL_SHIFT_BITS)).astype(np.int32)
+    cv2.fillPoly(mask, [vertices], 1, lineType=cv2.LINE_8, shift=_FILL_SHIFT_BITS)
+    inside = heights[y0 : y1 + 1, x0 : x1 + 1][mask.astype(bool)]
+    return inside[np.isfinite(inside)]
+
+
+@dataclass(frozen=True)
+class GraspVerdict:
+    """What the depth image says about one grasp.
+
+    ``colliding_fraction`` is that of the worse pad (of its valid pixels); ``support_fraction`` the share of
+    the closing region's valid pixels above ``min_object_height_m``. The two reasons are one short line
+    each, empty when that check passed; ``reason`` joins them.
+    """
+
+    collides: bool
+    colliding_fraction: float
+    supported: bool
+    support_fraction: float
+    collision_reason: str = ""
+    support_reason: str = ""
+
+    @property
+    def reason(self) -> str:
+        """Empty when the grasp is fine, otherwise why not."""
+        return "; ".join(part for part in (self.collision_reason, self.support_reason) if part)
+
+
+def check_grasp(
+    grasp: DetectedGrasp,
+    heights: NDArray[np.floating],
+    intrinsics: CameraIntrinsics,
+    depth_at_centre_m: float,
+    config: GraspCheckConfig,
+    *,
+    surface_radius_px: int = DEFAULT_DEPTH_RADIUS_PX,
+) -> GraspVerdict:
+    """Collision and support of ``grasp`` against ``heights`` ``[H, W]`` (metres above the support plane).
+
+    The fingertips close ``grasp_depth_offset_m`` below the grasped surface, whose height is the median of
+    the valid heights within ``surface_radius_px`` of the centre (never below the table). Where no height is
+    valid there, the fingertips are taken down to the table: the most cautious assumption for collisions.
+    The verdict does not depend on ``config.collision`` or ``config.require_support``: both checks always run.
+    """
+    height_image = np.asarray(heights, dtype=np.float64)
+    if height_image.ndim != 2:
+        raise InputError(f"heights must be [H, W], got shape {list(height_image.shape)}")
+    footprint = grasp_footprint(grasp, depth_at_centre_m, intrinsics, config.gripper)
+    rect = grasp.rectangle
+    column, row = round(rect.center_x), round(rect.center_y)
+    near_centre = height_image[
+        max(row - surface_radius_px, 0) : max(row + surface_radius_px + 1, 0),
+        max(column - surface_radius_px, 0) : max(column + surface_radius_px + 1, 0),
+    ]
+    near_centre = near_centre[np.isfinite(near_centre)]
+    surface_m = float(np.median(near_centre)) if near_centre.size else 0.0
+    fingertip_m = max(0.0, surface_m - config.gripper.grasp_depth_offset_m)
+    limit_m = fingertip_m + config.clearance_m
+
+    worst_fraction, collision_reason = 0.0, ""
+    for pad in footprint.pads:
+        pad_heights = _heights_inside(height_image, pad)
+        if pad_heights.size == 0:
+            continue  # off the image or no valid depth: nothing known to hit
+        colliding = pad_heights[pad_heights > limit_m]
+        fraction = colliding.size / pad_heights.size
+        if fraction > worst_fraction:
+            worst_fraction = fraction
+            if fraction > config.max_colliding_fraction:
+                pad_x, pad_y = pad.mean(axis=0)
+                taller_cm = (float(np.median(colliding)) - fingertip_m) * 100.0
+                collision_reason = (
+                    f"finger pad at pixel ({pad_x:.0f}, {pad_y:.0f}) over something {taller_cm:.1f} cm taller "
+                    f"than the fingertips ({fraction * 100:.0f} % of the pad)"
+                )
+
+    between = _heights_inside(height_image, footprint.closing_region)
+    support_fraction = float((between > config.min_object_height_m).mean()) if between.size else 0.0
+    supported = support_fraction >= config.min_support_fraction
+    if supported:
+        support_reason = ""
+    elif between.size == 0:
+        support_reason = "no valid depth between the fingers"
+    else:
+        support_reason = (
+            f"nothing stands between the fingers ({support_fraction * 100:.0f} % of the closing region above the table)"
+        )
+    return GraspVerdict(
+        collides=bool(collision_reason),
+        colliding_fraction=worst_fraction,
+        supported=supported,
+        support_fraction=support_fraction,
+        collision_reason=collision_reason,
+        support_reason=support_reason,
+    )
+
+
+@dataclass(frozen=True)
+class CheckedGrasp:
+    """One grasp after the checks: ``grasp`` carries the (possibly down-weighted) quality.
+
+    ``rejected`` grasps must not be executed; ``reason`` says why, or, for a kept grasp, what was noted
+    (a down-weighted collision, or why nothing was checked). ``verdict`` is None when the grasp was not
+    checked: checks off, no support plane in the frame, or no valid depth at its centre.
+    """
+
+    grasp: DetectedGrasp
+    rejected: bool = False
+    reason: str = ""
+    verdict: GraspVerdict | None = None
+
+
+def apply_grasp_checks(
+    grasps: Sequence[DetectedGrasp],
+    depth_m: NDArray[np.floating],
+    intrinsics: CameraIntrinsics,
+    config: GraspCheckConfig,
+    centre_depths_m: Sequence[float] | None = None,
+) -> tuple[CheckedGrasp, ...]:
+    """Check every grasp of one frame, in order; the support plane and height map are computed once.
+
+    ``centre_depths_m`` are the grasps' robust centre depths (what the pipeline already read with
+    :func:`aegdn_core.camera.robust_depth_m`); when None they are read here with the default window.
+    A grasp without a finite centre depth is passed through unchecked (the pipeline rejects it itself).
+    With ``config`` not active the grasps come back untouched, the same objects, and nothing is fitted.
+    """
+    if not config.active:
+        return tuple(CheckedGrasp(grasp) for grasp in grasps)
+    depth = _checked_depth(depth_m, intrinsics)
+    if centre_depths_m is None:
+        centre_depths_m = [robust_depth_m(depth, g.rectangle.center_x, g.rectangle.center_y) for g in grasps]
+    elif len(centre_depths_m) != len(grasps):
+        raise InputError(f"got {len(centre_depths_m)} centre depths for {len(grasps)} grasps")
+    if not grasps:
+        return ()
+    plane = support_plane(depth, intrinsics)
+    if plane is None:
+        _LOG.warning("no support plane in the depth image: grasps passed through unchecked")
+        note = "geometry not checked: no support plane in the depth image"
+        return tuple(CheckedGrasp(grasp, reason=note) for grasp in grasps)
+    heights = plane.height_map(depth, intrinsics)
+
+    checked: list[CheckedGrasp] = []
+    for grasp, centre_depth in zip(grasps, centre_depths_m, strict=True):
+        if not (math.isfinite(centre_depth) and centre_depth > 0.0):
+            checked.append(CheckedGrasp(grasp))
+            continue
+        verdict = check_grasp(grasp, heights, intrinsics, float(centre_depth), config)
+        reasons: list[str] = []
+        rejected = False
+        kept = grasp
+        if verdict.collides and config.collision != "off":
+            reasons.append(verdict.collision_reason)
+            if config.collision == "reject":
+                rejected = True
+            else:
+                kept = DetectedGrasp(grasp.rectangle, grasp.quality * config.downweight_factor)
+        if config.require_support and not verdict.supported:
+            reasons.append(verdict.support_reason)
+            rejected = True
+        checked.append(CheckedGrasp(kept, rejected=rejected, reason="; ".join(reasons), verdict=verdict))
+    return tuple(checked)
