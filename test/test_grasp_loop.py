@@ -76,7 +76,7 @@ def test_two_trials_detect_grasps_move_the_arm_and_report_outcomes(random_weight
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["trials"] == 2
     assert summary["completed"] is True
-    assert summary["errors"] == 0
+    assert summary["errors"] == 0, result.stderr[-4000:]
     assert summary["attempts"] == 2
     assert summary["detections"] >= 1, "no grasp was detected"
     assert summary["picks_attempted"] >= 1, "the arm never moved towards a grasp"
