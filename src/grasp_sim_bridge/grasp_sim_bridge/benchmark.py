@@ -115,6 +115,7 @@ class BenchmarkOptions:
     grconvnet_weights: str = ""
     detector_params: tuple[str, ...] = ()
     startup_timeout_s: float = 180.0
+    domain_id: int = -1
     log_dir: str = ""
     out: str = ""
     json: bool = False
@@ -173,6 +174,8 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchmarkOptions:
     parser.add_argument("--detector-param", action="append", default=[], metavar="NAME:=VALUE",
                         help="passed to every detector")
     parser.add_argument("--startup-timeout", type=float, default=180.0, help="seconds for the nodes to come up")
+    parser.add_argument("--domain-id", type=int, default=-1,
+                        help="ROS domain of the run (default: one of its own; give concurrent runs different ones)")
     parser.add_argument("--log-dir", default="", help="folder for the nodes' output (default: a new temp folder)")
     parser.add_argument("--out", default="", help="write attempts.jsonl, results.md, success_rates.png, sheet.png")
     parser.add_argument("--json", action="store_true", help="end with one line of JSON")
@@ -194,6 +197,7 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchmarkOptions:
         grconvnet_weights=args.grconvnet_weights,
         detector_params=tuple(args.detector_param),
         startup_timeout_s=args.startup_timeout,
+        domain_id=args.domain_id,
         log_dir=args.log_dir,
         out=args.out,
         json=args.json,
@@ -404,7 +408,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     log_dir = Path(options.log_dir) if options.log_dir else Path(tempfile.mkdtemp(prefix="aegdn-benchmark-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    env, domain_id = child_env(TrialOptions(), log_dir)
+    env, domain_id = child_env(TrialOptions(domain_id=options.domain_id), log_dir)
     plans = _plans(options)
     _LOG.info(
         "%s x %s, %d round(s) each (%d scenes per predictor), seed %d, objects %s, ROS domain %d, logs in %s",
