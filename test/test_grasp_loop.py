@@ -208,3 +208,22 @@ def test_stop_escalates_to_sigkill_for_a_child_that_ignores_sigint_and_sigterm(
     children.stop()
     assert process.returncode == -signal.SIGKILL
     assert time.monotonic() - started < 5.0
+
+
+@pytest.mark.slow
+def test_a_clutter_trial_asks_the_simulator_before_each_pick_and_never_picks_an_empty_table(
+    random_weights: Path, tmp_path: Path
+) -> None:
+    command = [*_trials_command(random_weights, tmp_path, 1), "--scene", "clutter", "--objects", "2", "--seed", "4"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=TRIALS_TIMEOUT_S, check=False)
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert (summary["trials"], summary["errors"]) == (1, 0), result.stderr[-4000:]
+    picks_logged = len(re.findall(r"pick (ran|not executed)", (tmp_path / "executor.log").read_text()))
+    assert summary["attempts"] == picks_logged, "every pick the executor made is an attempt, and only those"
+    assert summary["objects_cleared"] <= 2
+    if summary["cleared_tables"] == 1:
+        # These weights accept every peak: on the cleared table the detector still reports a grasp.
+        assert summary["false_empty_grasps"] == 1
+    else:
+        assert summary["false_empty_grasps"] == 0
