@@ -25,6 +25,7 @@ setup(
             f"benchmark = {PACKAGE}.benchmark:main",
             f"dataset_gen = {PACKAGE}.dataset_gen:main",
             f"physics_eval = {PACKAGE}.physics_eval:main",
+            f"empty_table = {PACKAGE}.empty_table:main",
             f"make_sample_bags = {PACKAGE}.make_sample_bags:main",
         ]
     },

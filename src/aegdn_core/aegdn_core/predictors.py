@@ -37,11 +37,13 @@ from aegdn_core.peers import GRConvNet, load_ggcnn_weights, load_grconvnet_peer
 from aegdn_core.pipeline import DetectorConfig, GraspDetector, GraspPredictor, ImageGrasps, NetworkPredictor
 from aegdn_core.postprocess import PostprocessConfig
 from aegdn_core.preprocess import CropResize, center_crop, prepare_input
+from aegdn_core.symmetry import SymmetrySet
 
 __all__ = [
     "CORNELL_METRES_PER_PX",
     "GRCONVNET_INPUT_SIZE_PX",
     "PREDICTOR_NAMES",
+    "PUBLISHED_SYMMETRY",
     "RANDOM_OPENING_M",
     "BlobPredictor",
     "GGCNNPredictor",
@@ -57,6 +59,9 @@ __all__ = [
 
 PredictorName = Literal["aegdn", "grconvnet", "ggcnn", "blob", "random"]
 PREDICTOR_NAMES: tuple[str, ...] = get_args(PredictorName)
+PUBLISHED_SYMMETRY: dict[str, SymmetrySet] = {"grconvnet": "none", "ggcnn": "none"}
+"""How each peer network was published to run: one pass. The four-turn average is AE-GDN's own setting (the
+detector's default); blob and random ignore it. Comparisons give each predictor its published setting."""
 
 GRCONVNET_INPUT_SIZE_PX = 224
 """The peer's input side: a 224 px crop of the 640x480 Cornell frame."""

@@ -39,7 +39,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from aegdn_core.errors import InputError
-from aegdn_core.predictors import default_grconvnet_weights_path
+from aegdn_core.predictors import PUBLISHED_SYMMETRY, default_grconvnet_weights_path
 from aegdn_interfaces.msg import PickAttempt
 from aegdn_interfaces.srv import ResetScene
 from aegdn_ros.conversions import color_to_rgb, time_to_ns
@@ -91,9 +91,6 @@ MAX_ATTEMPTS_PER_OBJECT_IN_CLUTTER = 3
 """A bound on a clutter round: attempts never exceed this many per object presented."""
 KEPT_IMAGES = 30
 """Colour frames kept for the picture sheet: the observation of the next attempt is among the newest."""
-PREDICTOR_DETECTOR_PARAMS: dict[str, tuple[str, ...]] = {"grconvnet": ("symmetry:=none",)}
-"""Each predictor as it was published: GR-ConvNet decodes one pass; the four-turn average is AE-GDN's own
-setting (the detector's default, which the other predictors ignore)."""
 _SCENARIO_SEED_STRIDE = 1_000_000
 _ROUND_SEED_STRIDE = 100
 
@@ -316,7 +313,8 @@ class _Progress:
 
 
 def _trial_options(options: BenchmarkOptions, predictor: str) -> TrialOptions:
-    detector = [f"model:={predictor}", *PREDICTOR_DETECTOR_PARAMS.get(predictor, ()), *options.detector_params]
+    published = [f"symmetry:={PUBLISHED_SYMMETRY[predictor]}"] if predictor in PUBLISHED_SYMMETRY else []
+    detector = [f"model:={predictor}", *published, *options.detector_params]
     weights = {"aegdn": options.aegdn_weights, "grconvnet": options.grconvnet_weights}.get(predictor, "")
     bridge = (f"ycb_dir:={options.objects_folder}", f"seed:={options.seed}")
     return TrialOptions(
