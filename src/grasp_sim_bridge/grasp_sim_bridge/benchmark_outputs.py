@@ -59,7 +59,7 @@ def _chart(results: Sequence[BenchmarkResult], path: Path) -> None:
     axes.set_ylim(0, 105)
     axes.set_ylabel("grasp success % (95 % Wilson interval)")
     axes.set_title("YCB benchmark: grasp success by scenario and predictor")
-    axes.legend(loc="lower left", fontsize="small")
+    axes.legend(loc="upper right", fontsize="small")
     figure.tight_layout()
     figure.savefig(path, dpi=_CHART_DPI)
     plt.close(figure)
