@@ -3,11 +3,12 @@
   ros2 run grasp_sim_bridge empty_table [--views 100] [--predictor aegdn,grconvnet,blob,random]
                                         [--min-quality 0.05] [--seed 0] [--json]
 
-Each view is the bridge's: the observation pose above the table with randomised appearance (table colour,
-light), every object removed. Every predictor sees the same views with its published settings
-(:data:`aegdn_core.predictors.PUBLISHED_SYMMETRY`), once with the geometric checks off and once with
-``require_support`` (:mod:`aegdn_core.grasp_checks`). A view counts when the predictor reports a usable grasp
-at or above ``--min-quality`` (the loop's threshold by default): a pick there would close on air. No ROS.
+Each view is the bridge's, rendered with the bridge node's default settings (renderer, randomised table
+colour and light) from the observation pose, every object removed. Every predictor sees the same views
+with its published settings (:data:`aegdn_core.predictors.PUBLISHED_SYMMETRY`), once with the geometric
+checks off and once with ``require_support`` (:mod:`aegdn_core.grasp_checks`). A view counts when the
+predictor reports a usable grasp at or above ``--min-quality`` (the loop's threshold by default): a pick
+there would close on air. No ROS graph is started.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from aegdn_core.pipeline import DetectorConfig
 from aegdn_core.postprocess import PostprocessConfig
 from aegdn_core.predictors import PUBLISHED_SYMMETRY, make_predictor
 from grasp_sim_bridge.benchmark_metrics import PREDICTOR_CHOICES, wilson_interval
-from grasp_sim_bridge.config import SimConfig
+from grasp_sim_bridge.bridge import BRIDGE_PARAMETERS, bridge_config_from_values
 from grasp_sim_bridge.records import Frame
 from grasp_sim_bridge.trials import DEFAULT_MIN_QUALITY
 from grasp_sim_bridge.world import SimWorld
@@ -57,7 +58,8 @@ class EmptyTableCount:
 def empty_table_views(views: int, seed: int = 0, progress: bool = False) -> tuple[list[Frame], CameraIntrinsics]:
     """``views`` frames of the empty table from the observation pose, scene ``seed + i`` for view ``i``."""
     frames: list[Frame] = []
-    with SimWorld(SimConfig(randomize_appearance=True), seed=seed) as world:
+    bridge_defaults = bridge_config_from_values({p.name: p.default for p in BRIDGE_PARAMETERS})
+    with SimWorld(bridge_defaults.sim, seed=seed) as world:
         for index in tqdm(range(views), desc="render", unit="view", disable=not progress, file=sys.stderr):
             world.reset(seed=seed + index, n_objects=1)  # the object only draws the scene's colours and light
             for body in world.object_ids:
