@@ -17,10 +17,8 @@ import argparse
 import dataclasses
 import json
 import logging
-import os
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections import deque
@@ -61,15 +59,18 @@ from grasp_sim_bridge.trials import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_OK,
-    REQUIRED_DISCOVERY_RANGE,
     RESET_TIMEOUT_S,
     ChildProcesses,
     NodeProcessError,
     TrialOptions,
     TrialRunner,
     child_env,
+    discovery_is_loopback,
     node_commands,
     raise_interrupt,
+    run_log_dir,
+    set_stop_handler,
+    write_line,
 )
 from grasp_sim_bridge.ycb import YCB_BENCHMARK_OBJECTS, default_ycb_dir, load_ycb_objects
 
@@ -240,8 +241,10 @@ def round_plan(
 class BenchmarkRunner(TrialRunner):
     """Plays rounds: reset a scene, ask the executor for one pick at a time, ask the bridge what is left."""
 
-    def __init__(self, options: BenchmarkOptions, predictor: str, children: ChildProcesses, context: Context) -> None:
-        super().__init__(_trial_options(options, predictor), children, context)
+    def __init__(
+        self, options: BenchmarkOptions, node_options: TrialOptions, children: ChildProcesses, context: Context
+    ) -> None:
+        super().__init__(node_options, children, context)
         self._benchmark = options
         self._images: deque[Image] = deque(maxlen=KEPT_IMAGES)
         self._images_lock = threading.Lock()
@@ -275,12 +278,13 @@ class BenchmarkRunner(TrialRunner):
             rules = RoundRules(options.attempts_per_object, options.attempts_per_object, stop_at_first_success=True)
         else:
             rules = RoundRules(MAX_ATTEMPTS_PER_OBJECT_IN_CLUTTER * len(presented), options.max_consecutive_failures)
-        first_view = [options.out != ""]
+        view_wanted = bool(options.out)
 
         def pick_once() -> PickRecord:
+            nonlocal view_wanted
             record, attempt = self.pick_once()
-            if first_view[0] and attempt is not None:
-                first_view[0] = False
+            if view_wanted and attempt is not None:
+                view_wanted = False
                 self._note_first_view(planned, predictor, attempt, sheet)
             return record
 
@@ -309,7 +313,6 @@ class BenchmarkRunner(TrialRunner):
 class _Progress:
     rounds: list[RoundRecord] = field(default_factory=list)
     sheet: list[SheetEntry] = field(default_factory=list)
-    startup_s: list[float] = field(default_factory=list)
 
 
 def _trial_options(options: BenchmarkOptions, predictor: str) -> TrialOptions:
@@ -338,21 +341,21 @@ def _run_predictor(
 ) -> None:  # fmt: skip
     predictor_logs = log_dir / predictor
     predictor_logs.mkdir(parents=True, exist_ok=True)
+    node_options = _trial_options(options, predictor)
     with ChildProcesses(env, predictor_logs) as children:
         started = time.monotonic()
-        for name, command in node_commands(_trial_options(options, predictor)).items():
+        for name, command in node_commands(node_options).items():
             children.start(name, command)
         context = Context()
         rclpy.init(context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
         executor = SingleThreadedExecutor(context=context)
-        runner = BenchmarkRunner(options, predictor, children, context)
+        runner = BenchmarkRunner(options, node_options, children, context)
         executor.add_node(runner)
         spinner = threading.Thread(target=executor.spin, name="spin", daemon=True)
         spinner.start()
         try:
             runner.wait_until_ready()
-            progress.startup_s.append(time.monotonic() - started)
-            _LOG.info("%s: nodes ready after %.1f s", predictor, progress.startup_s[-1])
+            _LOG.info("%s: nodes ready after %.1f s", predictor, time.monotonic() - started)
             for planned in _plans(options):
                 progress.rounds.append(runner.play(planned, predictor, progress.sheet))
                 done = [r for r in progress.rounds if r.predictor == predictor]
@@ -387,25 +390,18 @@ def _results(options: BenchmarkOptions, rounds: Sequence[RoundRecord]) -> list[B
     ]
 
 
-def _write(line: str) -> None:
-    sys.stdout.write(line + "\n")
-    sys.stdout.flush()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark and print its tables; see the module docstring for the exit status."""
     options = parse_args(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="[benchmark] %(message)s", stream=sys.stderr)
-    if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != REQUIRED_DISCOVERY_RANGE:
-        _LOG.error("refusing to run: ROS_AUTOMATIC_DISCOVERY_RANGE must be LOCALHOST (source scripts/env.sh)")
+    if not discovery_is_loopback():
         return EXIT_USAGE
     try:
         check_inputs(options)
     except InputError as err:
         _LOG.error("%s", err)
         return EXIT_USAGE
-    log_dir = Path(options.log_dir) if options.log_dir else Path(tempfile.mkdtemp(prefix="aegdn-benchmark-"))
-    log_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = run_log_dir(options.log_dir, "aegdn-benchmark-")
     env, domain_id = child_env(TrialOptions(domain_id=options.domain_id), log_dir)
     plans = _plans(options)
     _LOG.info(
@@ -413,8 +409,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ",".join(options.scenarios), ",".join(options.predictors), options.rounds, len(plans), options.seed,
         options.objects_folder, domain_id, log_dir,
     )  # fmt: skip
-    for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(stop_signal, raise_interrupt)
+    set_stop_handler(raise_interrupt)
     started = time.monotonic()
     status = EXIT_OK
     progress = _Progress()
@@ -430,17 +425,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         status = EXIT_INTERRUPTED
         _LOG.warning("interrupted: every node was stopped; the table holds the rounds played so far")
     finally:
-        for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            signal.signal(stop_signal, signal.SIG_IGN)
+        set_stop_handler(signal.SIG_IGN)
     if status == EXIT_OK and any(r.error for r in progress.rounds):
         status = EXIT_FAILED
     results = _results(options, progress.rounds)
     wall_s = time.monotonic() - started
-    _write(format_results(results))
-    _write(f"{len(progress.rounds)} scene(s) in {wall_s / 60:.1f} min; node output in {log_dir}")
+    write_line(format_results(results))
+    write_line(f"{len(progress.rounds)} scene(s) in {wall_s / 60:.1f} min; node output in {log_dir}")
     if options.out:
         written = write_outputs(Path(options.out), results, progress.rounds, progress.sheet)
-        _write("wrote " + ", ".join(str(p) for p in written))
+        write_line("wrote " + ", ".join(str(p) for p in written))
     if options.json:
-        _write(json.dumps(results_json(results, options.seed, wall_s=wall_s, completed=status == EXIT_OK)))
+        write_line(json.dumps(results_json(results, options.seed, wall_s=wall_s, completed=status == EXIT_OK)))
     return status

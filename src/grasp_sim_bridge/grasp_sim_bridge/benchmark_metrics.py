@@ -15,7 +15,6 @@ The rules (``ros2 run grasp_sim_bridge benchmark``; how a round goes on and ends
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -205,10 +204,6 @@ def format_results(results: Sequence[BenchmarkResult]) -> str:
     return "\n".join(lines)
 
 
-def _finite(value: float) -> float:
-    return value if math.isfinite(value) else 0.0
-
-
 def result_json(result: BenchmarkResult) -> dict[str, Any]:
     """The JSON object of one result (the issue's schema, plus the extra counts)."""
     low, high = result.success_rate_ci95
@@ -218,14 +213,14 @@ def result_json(result: BenchmarkResult) -> dict[str, Any]:
         "rounds": result.rounds,
         "attempts": result.attempts,
         "successes": result.successes,
-        "success_rate": _finite(result.success_rate),
+        "success_rate": result.success_rate,
         "success_rate_ci95": [low, high],
         "objects_presented": result.objects_presented,
         "objects_removed": result.objects_removed,
-        "declutter_rate": _finite(result.declutter_rate),
+        "declutter_rate": result.declutter_rate,
         "false_empty_grasps": result.false_empty_grasps,
         "cleared_tables": result.cleared_tables,
-        "first_attempt_rate": _finite(result.first_attempt_rate),
+        "first_attempt_rate": result.first_attempt_rate,
         "errors": result.errors,
     }
     if result.objects:

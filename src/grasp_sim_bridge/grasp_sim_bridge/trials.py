@@ -26,7 +26,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType, TracebackType
@@ -56,11 +56,15 @@ __all__ = [
     "TrialOptions",
     "TrialRunner",
     "child_env",
+    "discovery_is_loopback",
     "main",
     "node_commands",
     "parse_args",
     "pick_record",
     "raise_interrupt",
+    "run_log_dir",
+    "set_stop_handler",
+    "write_line",
 ]
 
 _LOG = logging.getLogger("trials")
@@ -455,6 +459,33 @@ def raise_interrupt(signum: int, frame: FrameType | None) -> None:
     raise Interrupted(signum)
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def set_stop_handler(handler: Callable[[int, FrameType | None], None] | signal.Handlers) -> None:
+    """Install ``handler`` for every stop signal: :func:`raise_interrupt` for a run, ``SIG_IGN`` while it ends.
+
+    Installed explicitly: a shell starting a run in the background leaves SIGINT ignored otherwise.
+    """
+    for stop_signal in STOP_SIGNALS:
+        signal.signal(stop_signal, handler)
+
+
+def discovery_is_loopback() -> bool:
+    """Whether DDS discovery is kept on loopback, as every run requires; says why not in one error line."""
+    if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") == REQUIRED_DISCOVERY_RANGE:
+        return True
+    _LOG.error("refusing to run: ROS_AUTOMATIC_DISCOVERY_RANGE must be LOCALHOST (source scripts/env.sh)")
+    return False
+
+
+def run_log_dir(log_dir: str, prefix: str) -> Path:
+    """The folder for a run's node output: ``log_dir``, or a new temporary one named ``prefix...``; created."""
+    path = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix=prefix))
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def child_env(options: TrialOptions, log_dir: Path) -> tuple[dict[str, str], int]:
     domain_id = options.domain_id if options.domain_id >= 0 else _DOMAIN_BASE + os.getpid() % _DOMAIN_SPAN
     env = dict(os.environ)
@@ -466,7 +497,8 @@ def child_env(options: TrialOptions, log_dir: Path) -> tuple[dict[str, str], int
     return env, domain_id
 
 
-def _write(line: str) -> None:
+def write_line(line: str) -> None:
+    """One line of the report on stdout, flushed (a pipe reads it at once)."""
     sys.stdout.write(line + "\n")
     sys.stdout.flush()
 
@@ -512,19 +544,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the trials and print the table; exit status 0 when every trial ran, 1 on a failure, 130 on Ctrl-C."""
     options = parse_args(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="[trials] %(message)s", stream=sys.stderr)
-    if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != REQUIRED_DISCOVERY_RANGE:
-        _LOG.error("refusing to run: ROS_AUTOMATIC_DISCOVERY_RANGE must be LOCALHOST (source scripts/env.sh)")
+    if not discovery_is_loopback():
         return EXIT_FAILED
-    log_dir = Path(options.log_dir) if options.log_dir else Path(tempfile.mkdtemp(prefix="aegdn-trials-"))
-    log_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = run_log_dir(options.log_dir, "aegdn-trials-")
     env, domain_id = child_env(options, log_dir)
     _LOG.info(
         "%d %s trial(s), seed %d, %s split, weights %s, ROS domain %d, logs in %s",
         options.trials, options.scene, options.seed, options.split, options.weights or "(shipped)", domain_id, log_dir,
     )  # fmt: skip
-    # Installed explicitly: a shell starting this in the background leaves SIGINT ignored otherwise.
-    for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(stop_signal, raise_interrupt)
+    set_stop_handler(raise_interrupt)
     wall_started = time.monotonic()
     status = EXIT_OK
     signalled = False
@@ -539,14 +567,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         status = EXIT_INTERRUPTED
         signalled = getattr(err, "signum", signal.SIGINT) == signal.SIGINT
     finally:
-        for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            signal.signal(stop_signal, signal.SIG_IGN)
+        set_stop_handler(signal.SIG_IGN)
         children.stop(signalled)
         if status == EXIT_INTERRUPTED:
             _LOG.warning("interrupted: every node was stopped")
     summary = summarize(progress.trials, options.scene)
-    _write(format_report(summary))
-    _write(f"nodes up in {progress.startup_s:.1f} s; node output in {log_dir}")
+    write_line(format_report(summary))
+    write_line(f"nodes up in {progress.startup_s:.1f} s; node output in {log_dir}")
     if options.json:
         extra = {
             "seed": options.seed,
@@ -556,5 +583,5 @@ def main(argv: Sequence[str] | None = None) -> int:
             "wall_s": time.monotonic() - wall_started,
             "completed": status == EXIT_OK,
         }
-        _write(json.dumps(summary_json(summary, **extra)))
+        write_line(json.dumps(summary_json(summary, **extra)))
     return status
