@@ -43,6 +43,7 @@ __all__ = [
     "ObjectSpec",
     "Split",
     "fit_scale",
+    "mesh_vertex_extent_m",
     "object_by_name",
     "object_catalogue",
     "objects_for_split",
@@ -121,7 +122,7 @@ def random_urdf_split(folder_index: int) -> Split:
     return "test" if folder_index % TEST_FOLDER_MODULUS == 0 else "train"
 
 
-def _mesh_vertex_extent_m(urdf_path: str) -> NDArray[np.float64] | None:
+def mesh_vertex_extent_m(urdf_path: str) -> NDArray[np.float64] | None:
     """Bounding-box sides of the URDF's first collision mesh with its mesh scale; None if broken."""
     root = ET.parse(urdf_path).getroot()
     mesh = root.find("./link/collision/geometry/mesh")
@@ -158,7 +159,7 @@ def object_catalogue() -> tuple[ObjectSpec, ...]:
     for index in range(RANDOM_URDF_COUNT):
         folder = f"{index:03d}"
         urdf_path = os.path.join(data_dir, "random_urdfs", folder, f"{folder}.urdf")
-        extent = _mesh_vertex_extent_m(urdf_path)
+        extent = mesh_vertex_extent_m(urdf_path)
         spec = None if extent is None else _make_spec(f"random_{folder}", urdf_path, random_urdf_split(index), extent)
         if spec is None:
             skipped.append(index)

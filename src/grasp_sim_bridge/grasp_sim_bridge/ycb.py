@@ -21,10 +21,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from aegdn_core.errors import InputError
-from grasp_sim_bridge.objects import ObjectSpec
+from grasp_sim_bridge.objects import ObjectSpec, mesh_vertex_extent_m
 
 __all__ = [
     "LAY_ON_SIDE_PITCH_RAD",
@@ -180,22 +178,12 @@ def _refuse(offending: list[str]) -> None:
 def _collision_extent_m(urdf_path: str) -> tuple[float, float, float]:
     """Sorted bounding-box sides of the URDF's collision mesh (pybullet's AABB of it is up to 2x loose)."""
     try:
-        mesh = ET.parse(urdf_path).getroot().find("./link/collision/geometry/mesh")
+        extent = mesh_vertex_extent_m(urdf_path)
     except (OSError, ET.ParseError) as err:
-        raise InputError(f"cannot read {urdf_path}: {err}") from err
-    if mesh is None:
-        raise InputError(f"{urdf_path} has no collision mesh")
-    mesh_scale = np.array([float(value) for value in mesh.get("scale", "1 1 1").split()])
-    obj_path = Path(urdf_path).parent / mesh.get("filename", "")
-    try:
-        with obj_path.open(encoding="ascii", errors="replace") as handle:
-            rows = [line.split()[1:4] for line in handle if line.startswith("v ")]
-    except OSError as err:
-        raise InputError(f"cannot read the collision mesh of {urdf_path}: {err}") from err
-    vertices = np.array(rows, dtype=np.float64)
-    if vertices.size == 0:
-        raise InputError(f"the collision mesh {obj_path} has no vertices")
-    sides = sorted(float(side) for side in np.ptp(vertices, axis=0) * mesh_scale)
+        raise InputError(f"cannot read {urdf_path} or its collision mesh: {err}") from err
+    if extent is None:
+        raise InputError(f"{urdf_path} has no collision mesh with finite vertices")
+    sides = sorted(float(side) for side in extent)
     return sides[0], sides[1], sides[2]
 
 
