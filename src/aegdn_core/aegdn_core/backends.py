@@ -29,9 +29,11 @@ from __future__ import annotations
 import contextlib
 import copy
 import logging
+import platform
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal, Protocol, get_args, runtime_checkable
 
 import torch
@@ -45,6 +47,7 @@ __all__ = [
     "BF16_MIN_CHANNELS",
     "PRECISIONS",
     "BackendKind",
+    "CpuDescription",
     "CpuFeatures",
     "InferenceBackend",
     "ModelBackend",
@@ -52,6 +55,7 @@ __all__ = [
     "available_backends",
     "bf16_support",
     "compile_support",
+    "cpu_description",
     "cpu_features",
     "make_backend",
 ]
@@ -110,6 +114,46 @@ def cpu_features() -> CpuFeatures:
         amx_tile=probe("_is_amx_tile_supported"),
         avx512_bf16=probe("_is_avx512_bf16_supported"),
         mkldnn_bf16=mkldnn_bf16,
+    )
+
+
+SPEED_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_tile", "amx_bf16", "amx_int8")
+"""The CPU flags (as Linux names them) that decide which inference path is fastest."""
+
+
+@dataclass(frozen=True)
+class CpuDescription:
+    """Which CPU this is, for figures and for keying measurements: its model name and speed flags."""
+
+    model: str
+    flags: tuple[str, ...]
+    """Those of ``SPEED_FLAGS`` the CPU has."""
+    capability: str
+    """PyTorch's vector ISA level, e.g. ``AVX2``."""
+
+    def key(self) -> str:
+        return f"{self.model}|{','.join(self.flags)}|{self.capability}"
+
+
+def cpu_description(cpuinfo: Path = Path("/proc/cpuinfo")) -> CpuDescription:
+    """This machine's CPU from ``cpuinfo`` (Linux); elsewhere the platform's name and no flags."""
+    model = ""
+    present: set[str] = set()
+    try:
+        for line in cpuinfo.read_text().splitlines():
+            name, _, value = line.partition(":")
+            if not model and name.strip() == "model name":
+                model = value.strip()
+            elif not present and name.strip() == "flags":
+                present = set(value.split())
+            if model and present:
+                break
+    except OSError:
+        pass
+    return CpuDescription(
+        model=model or platform.processor() or platform.machine(),
+        flags=tuple(flag for flag in SPEED_FLAGS if flag in present),
+        capability=torch.backends.cpu.get_cpu_capability(),
     )
 
 

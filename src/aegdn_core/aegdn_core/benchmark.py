@@ -4,16 +4,13 @@ For AE-GDN and, for comparison, GG-CNN (depth) and GR-ConvNet (RGB-D, 32 channel
 input, every requested ``(backend, precision)`` of :mod:`aegdn_core.backends` is
 
 1. built (its setup time, compilation included, is reported),
-2. checked against eager fp32 on a set of realistic inputs: the top-1 grasp must match (IoU above
-   ``TOP1_MIN_IOU`` and axes within ``TOP1_MAX_ANGLE_DEG``) on at least ``AGREEMENT_MIN_FRACTION``
-   of them; the largest and mean absolute error of each map are reported too,
+2. checked against eager fp32 on synthetic tabletop frames by :mod:`aegdn_core.agreement`'s top-1
+   rule; the largest and mean absolute error of each map are reported too,
 3. timed at batch 1 after a warm-up, round-robin with the other backends of the same network so
    that a change in machine load hits all of them alike; medians and 95th percentiles, and the
    ratio of each median to eager fp32's from the same rounds.
 
-The inputs are synthetic tabletop RGB-D frames (a tilted table, boxes and domes of random size,
-pose and colour, sensor noise, holes) passed through the detector's own
-:func:`~aegdn_core.preprocess.prepare_input`. AE-GDN uses the shipped weights when they exist
+AE-GDN uses the shipped weights when they exist
 (:func:`~aegdn_core.pipeline.default_weights_path`) or a given checkpoint; otherwise, as the peers
 always do, a seeded random network whose BatchNorm statistics are measured on the scenes and
 whose heads are scaled to plausible map ranges, because an uncalibrated random network gives
@@ -24,9 +21,6 @@ timed too, and the whole pipeline with eager fp32 and with the best agreeing bac
 the process's peak resident set while each backend is built and checked (Linux lets us reset the
 peak in between; earlier backends stay alive, so the increase over the resident set just before
 is reported too), tracemalloc's peak for pre- and post-processing, and on CUDA the allocator's.
-
-Agreement is strict: on a scene whose two best peaks differ in quality by less than bf16's
-rounding (seen with random weights: 5e-5 apart), any reduced precision may pick the other peak.
 """
 
 from __future__ import annotations
@@ -44,30 +38,40 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
-from numpy.typing import NDArray
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from aegdn_core.agreement import (
+    AGREEMENT_MIN_FRACTION,
+    DEGENERATE_OPENING_PX,
+    TOP1_MAX_ANGLE_DEG,
+    TOP1_MIN_IOU,
+    Agreement,
+    Scene,
+    maps_numpy,
+    scene_crop,
+    scene_inputs,
+    synthetic_scene,
+    top1_agreement,
+)
 from aegdn_core.backends import (
     BACKENDS,
     PRECISIONS,
     InferenceBackend,
     ModelBackend,
+    cpu_description,
     cpu_features,
     make_backend,
 )
 from aegdn_core.checkpoint import load_checkpoint
 from aegdn_core.complexity import count_macs, count_parameters
-from aegdn_core.geometry import angle_difference_rad, rectangle_iou
-from aegdn_core.grasp import GraspRectangle
 from aegdn_core.model import AEGDN, ModelConfig, build_model
 from aegdn_core.peers import GGCNN, GGCNNConfig, GRConvNet, GRConvNetConfig, build_ggcnn, build_grconvnet
 from aegdn_core.pipeline import default_weights_path
-from aegdn_core.postprocess import PostprocessConfig, best_grasp, detect_grasps
-from aegdn_core.preprocess import CropResize, center_crop, prepare_input
+from aegdn_core.postprocess import PostprocessConfig, detect_grasps
+from aegdn_core.preprocess import prepare_input
 from aegdn_core.symmetry import SymmetrySet, symmetric_forward, symmetries
 from aegdn_core.threads import describe_openmp_wait
 
@@ -92,30 +96,10 @@ __all__ = [
 
 _LOG = logging.getLogger(__name__)
 
-TOP1_MIN_IOU = 0.9
-TOP1_MAX_ANGLE_DEG = 5.0
-AGREEMENT_MIN_FRACTION = 0.99
-DEGENERATE_OPENING_PX = 1.0
-"""Grasps narrower than this have (almost) no area and no meaningful IoU: they match when they
-sit at the same pixel (an untrained network's width map is often negative, i.e. zero opening)."""
-
 DEFAULT_BACKENDS: tuple[tuple[str, str], ...] = tuple(
     (backend, precision) for precision in PRECISIONS for backend in BACKENDS
 )
 _REFERENCE = ("eager", "fp32")
-
-SCENE_HEIGHT_PX = 480
-SCENE_WIDTH_PX = 640
-_TABLE_DEPTH_RANGE_M = (0.55, 0.80)
-_TABLE_TILT_M_PER_PX = 1.5e-4
-_OBJECT_COUNT_RANGE = (1, 5)  # upper bound exclusive
-_OBJECT_HALF_LENGTH_RANGE_PX = (12.0, 60.0)
-_OBJECT_HALF_WIDTH_RANGE_PX = (8.0, 35.0)
-_OBJECT_HEIGHT_RANGE_M = (0.02, 0.12)
-_DEPTH_NOISE_M = 0.001
-_HOLE_COUNT_RANGE = (0, 6)
-_HOLE_RADIUS_RANGE_PX = (2, 10)
-_TABLE_TEXTURE_STD = 6.0
 
 _CALIBRATION_SCENES = 8
 # (mean, standard deviation) the calibrated random heads are scaled to: quality, cos, sin, width.
@@ -162,20 +146,6 @@ class BenchmarkConfig:
         ModelConfig(dense_layers=self.dense_layers, input_size=self.input_size)
         GGCNNConfig(input_size=self.input_size)
         GRConvNetConfig(input_size=self.input_size)
-
-
-@dataclass(frozen=True)
-class Agreement:
-    """How one backend's maps compare with eager fp32's on the same inputs (maps: quality, cos, sin, width)."""
-
-    scenes: int
-    top1_matches: int
-    top1_fraction: float
-    passed: bool
-    max_abs_error: tuple[float, float, float, float]
-    mean_abs_error: tuple[float, float, float, float]
-    worst_iou: float
-    worst_angle_deg: float
 
 
 @dataclass(frozen=True)
@@ -270,49 +240,6 @@ def parse_backend_list(text: str) -> tuple[tuple[str, str], ...]:
     if not pairs:
         raise ValueError("the backend list is empty")
     return tuple(pairs)
-
-
-def synthetic_scene(rng: np.random.Generator) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
-    """A 640x480 tabletop frame: ``rgb`` ``[H, W, 3]`` uint8 and ``depth_m`` ``[H, W]`` float32 (NaN holes).
-
-    A table seen from above at 0.55-0.8 m, slightly tilted, textured, with one to four objects:
-    boxes (flat tops) and domes (ellipsoid caps) 2-12 cm high, shaded by height.
-    """
-    rows, cols = np.mgrid[0:SCENE_HEIGHT_PX, 0:SCENE_WIDTH_PX].astype(np.float32)
-    tilt_x, tilt_y = rng.uniform(-_TABLE_TILT_M_PER_PX, _TABLE_TILT_M_PER_PX, 2)
-    table_m = rng.uniform(*_TABLE_DEPTH_RANGE_M)
-    depth = table_m + tilt_x * (cols - SCENE_WIDTH_PX / 2) + tilt_y * (rows - SCENE_HEIGHT_PX / 2)
-    colour = np.empty((SCENE_HEIGHT_PX, SCENE_WIDTH_PX, 3), np.float32)
-    colour[:] = rng.uniform(60.0, 200.0, 3)
-    colour += rng.normal(0.0, _TABLE_TEXTURE_STD, (SCENE_HEIGHT_PX, SCENE_WIDTH_PX, 1))
-    for _ in range(rng.integers(*_OBJECT_COUNT_RANGE)):
-        centre_x = rng.uniform(0.3, 0.7) * SCENE_WIDTH_PX
-        centre_y = rng.uniform(0.25, 0.75) * SCENE_HEIGHT_PX
-        half_length = rng.uniform(*_OBJECT_HALF_LENGTH_RANGE_PX)
-        half_width = rng.uniform(*_OBJECT_HALF_WIDTH_RANGE_PX)
-        angle = rng.uniform(0.0, math.pi)
-        along = (cols - centre_x) * math.cos(angle) + (rows - centre_y) * math.sin(angle)
-        across = (rows - centre_y) * math.cos(angle) - (cols - centre_x) * math.sin(angle)
-        if rng.random() < 0.5:
-            inside = (np.abs(along) < half_length) & (np.abs(across) < half_width)
-            profile = np.ones_like(along)
-        else:
-            radius_sq = (along / half_length) ** 2 + (across / half_width) ** 2
-            inside = radius_sq < 1.0
-            profile = np.sqrt(np.clip(1.0 - radius_sq, 0.0, 1.0))
-        top = table_m - rng.uniform(*_OBJECT_HEIGHT_RANGE_M) * profile
-        depth = np.where(inside, np.minimum(depth, top), depth)
-        shade = 0.7 + 0.3 * profile[..., np.newaxis]
-        colour = np.where(inside[..., np.newaxis], rng.uniform(0.0, 255.0, 3) * shade, colour)
-    depth = (depth + rng.normal(0.0, _DEPTH_NOISE_M, depth.shape)).astype(np.float32)
-    for _ in range(rng.integers(*_HOLE_COUNT_RANGE)):
-        centre = (int(rng.integers(0, SCENE_WIDTH_PX)), int(rng.integers(0, SCENE_HEIGHT_PX)))
-        cv2.circle(depth, centre, int(rng.integers(*_HOLE_RADIUS_RANGE_PX)), float("nan"), -1)
-    return np.clip(colour, 0.0, 255.0).astype(np.uint8), depth
-
-
-def _scene_crop(input_size: int) -> CropResize:
-    return center_crop(SCENE_HEIGHT_PX, SCENE_WIDTH_PX, SCENE_HEIGHT_PX, input_size)
 
 
 @contextmanager
@@ -423,15 +350,9 @@ class _Network:
     inputs: tuple[Tensor, ...]
 
 
-Scene = tuple[NDArray[np.uint8], NDArray[np.float32]]
-
-
-def _scene_inputs(scenes: Sequence[Scene], crop: CropResize, modality: str) -> tuple[Tensor, ...]:
-    return tuple(torch.from_numpy(prepare_input(rgb, depth, crop, modality))[None] for rgb, depth in scenes)
-
 
 def _networks(config: BenchmarkConfig, scenes: Sequence[Scene]) -> list[_Network]:
-    crop = _scene_crop(config.input_size)
+    crop = scene_crop(config.input_size)
     networks: list[_Network] = []
     # An explicit checkpoint must load (CheckpointError otherwise); the shipped one is used if present.
     weights_path = Path(config.weights) if config.weights else default_weights_path()
@@ -447,11 +368,11 @@ def _networks(config: BenchmarkConfig, scenes: Sequence[Scene]) -> list[_Network
             )
         aegdn: nn.Module = build_model(model_config)
         aegdn.load_state_dict(loaded.model.state_dict())
-        inputs = _scene_inputs(scenes, crop, model_config.modality)
+        inputs = scene_inputs(scenes, crop, model_config.modality)
         weights = f"trained: {weights_path}"
     else:
         model_config = ModelConfig(dense_layers=config.dense_layers, input_size=config.input_size)
-        inputs = _scene_inputs(scenes, crop, model_config.modality)
+        inputs = scene_inputs(scenes, crop, model_config.modality)
         aegdn = _calibrate(
             _seeded(lambda: build_model(model_config), config.seed), torch.cat(inputs[:_CALIBRATION_SCENES])
         )
@@ -468,64 +389,10 @@ def _networks(config: BenchmarkConfig, scenes: Sequence[Scene]) -> list[_Network
             ),
         ):
             # The peers are only for comparison: fewer scenes keep GR-ConvNet's 20 G MACs affordable.
-            peer_inputs = _scene_inputs(scenes[: config.peer_scenes], crop, modality)
+            peer_inputs = scene_inputs(scenes[: config.peer_scenes], crop, modality)
             peer = _calibrate(_seeded(builder, config.seed), torch.cat(peer_inputs[:_CALIBRATION_SCENES]))
             networks.append(_Network(name, modality, peer.eval(), peer_weights, peer_inputs))
     return networks
-
-
-def _maps_numpy(maps: Sequence[Tensor]) -> tuple[NDArray[np.float32], ...]:
-    return tuple(m[0, 0].detach().float().cpu().numpy() for m in maps)
-
-
-def _top1(maps: Sequence[Tensor], postprocess: PostprocessConfig) -> GraspRectangle:
-    return best_grasp(*_maps_numpy(maps), config=postprocess).rectangle
-
-
-def _agreement(
-    reference: Sequence[tuple[Tensor, ...]],
-    runner: InferenceBackend,
-    inputs: Sequence[Tensor],
-    postprocess: PostprocessConfig,
-) -> Agreement:
-    """Compare ``runner``'s maps and top-1 grasps on ``inputs`` with the reference maps of the same inputs."""
-    matches = 0
-    worst_iou = 1.0
-    worst_angle_deg = 0.0
-    max_error = [0.0] * len(_HEAD_TARGETS)
-    error_sums = [0.0] * len(_HEAD_TARGETS)
-    for ref_maps, batch in zip(reference, inputs, strict=True):
-        cand_maps = tuple(m.cpu() for m in runner(batch))
-        for index, (ref, cand) in enumerate(zip(ref_maps, cand_maps, strict=True)):
-            difference = (ref - cand).abs()
-            max_error[index] = max(max_error[index], float(difference.max()))
-            error_sums[index] += float(difference.mean())
-        ref_grasp = _top1(ref_maps, postprocess)
-        cand_grasp = _top1(cand_maps, postprocess)
-        iou = rectangle_iou(ref_grasp, cand_grasp)
-        angle_deg = math.degrees(angle_difference_rad(ref_grasp.angle_rad, cand_grasp.angle_rad))
-        degenerate_match = max(ref_grasp.opening_px, cand_grasp.opening_px) < DEGENERATE_OPENING_PX and (
-            ref_grasp.center_x,
-            ref_grasp.center_y,
-        ) == (cand_grasp.center_x, cand_grasp.center_y)
-        if degenerate_match:
-            iou = 1.0
-        worst_iou = min(worst_iou, iou)
-        worst_angle_deg = max(worst_angle_deg, angle_deg)
-        matches += iou > TOP1_MIN_IOU and angle_deg <= TOP1_MAX_ANGLE_DEG
-    count = len(reference)
-    fraction = matches / count
-    quality_err, cos_err, sin_err, width_err = (total / count for total in error_sums)
-    return Agreement(
-        scenes=count,
-        top1_matches=matches,
-        top1_fraction=fraction,
-        passed=fraction >= AGREEMENT_MIN_FRACTION,
-        max_abs_error=(max_error[0], max_error[1], max_error[2], max_error[3]),
-        mean_abs_error=(quality_err, cos_err, sin_err, width_err),
-        worst_iou=worst_iou,
-        worst_angle_deg=worst_angle_deg,
-    )
 
 
 def _round_robin_ms(
@@ -577,7 +444,7 @@ def _measure_network(
         setups[requested] = time.perf_counter() - started
         if not reference:
             reference = [tuple(m.cpu() for m in runner(batch)) for batch in network.inputs]
-        agreements[requested] = _agreement(reference, runner, network.inputs, postprocess)
+        agreements[requested] = top1_agreement(reference, runner, network.inputs, postprocess)
         peaks[requested] = _peak_memory_mib(device)
         added[requested] = max(0.0, peaks[requested] - before_mib)
         built[requested] = runner
@@ -635,9 +502,9 @@ def _measure_stages(
     progress: tqdm,
 ) -> StageTimings:
     rgb, depth = scene
-    crop = _scene_crop(config.input_size)
+    crop = scene_crop(config.input_size)
     postprocess = PostprocessConfig()
-    maps = _maps_numpy(eager(network.inputs[0]))
+    maps = maps_numpy(eager(network.inputs[0]))
 
     def preprocess() -> object:
         return prepare_input(rgb, depth, crop, network.modality)
@@ -651,7 +518,7 @@ def _measure_stages(
         def run() -> object:
             batch = torch.from_numpy(prepare_input(rgb, depth, crop, network.modality))[None]
             maps = symmetric_forward(backend, batch, group)
-            return detect_grasps(*_maps_numpy(maps), config=postprocess, crop=crop)
+            return detect_grasps(*maps_numpy(maps), config=postprocess, crop=crop)
 
         return run
 
@@ -691,15 +558,7 @@ def _measure_stages(
 
 
 def _device_name(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    return torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_description().model
 
 
 def _environment(config: BenchmarkConfig, device: torch.device) -> dict[str, Any]:
@@ -716,6 +575,7 @@ def _environment(config: BenchmarkConfig, device: torch.device) -> dict[str, Any
         "amx_tile": features.amx_tile,
         "avx512_bf16": features.avx512_bf16,
         "mkldnn_bf16": features.mkldnn_bf16,
+        "cpu": asdict(cpu_description()),
     }
 
 

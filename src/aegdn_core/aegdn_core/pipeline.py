@@ -25,7 +25,7 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from aegdn_core.backends import BackendKind, Precision, make_backend
+from aegdn_core.backend_choice import BackendChoice, ChoiceRecord, PrecisionChoice, prepare_backend
 from aegdn_core.camera import (
     CAMERA_FRAME,
     DEFAULT_DEPTH_RADIUS_PX,
@@ -213,6 +213,10 @@ class GraspPredictor(abc.ABC):
     def describe(self) -> str:
         """One line saying what predicts (model, weights, how it runs), for a start-up log."""
 
+    def inference_path(self) -> str:
+        """How the network runs (``compiled-fp32``, ``... (auto)``); empty for a predictor without a network."""
+        return ""
+
     @abc.abstractmethod
     def image_grasps(
         self,
@@ -333,8 +337,8 @@ class NetworkPredictor(GraspPredictor):
         model: nn.Module,
         config: DetectorConfig | None = None,
         device: str = "cpu",
-        backend: BackendKind = "fused",
-        precision: Precision = "fp32",
+        backend: BackendChoice = "fused",
+        precision: PrecisionChoice = "fp32",
         weights_path: Path | None = None,
         *,
         input_shape: tuple[int, int] | None = None,
@@ -349,7 +353,11 @@ class NetworkPredictor(GraspPredictor):
         self.in_channels, self.input_size = input_shape
         self.weights_path = weights_path
         example_shape = (self.in_channels, self.input_size, self.input_size)
-        self.backend = make_backend(self.model, backend, precision, self.device, example_shape=example_shape)
+        self.backend_choice: ChoiceRecord | None
+        """What ``auto`` measured and chose (None for an explicit backend and precision)."""
+        self.backend, self.backend_choice = prepare_backend(
+            self.model, backend, precision, self.device, example_shape=example_shape, symmetry=self.config.symmetry
+        )
 
     @abc.abstractmethod
     def crop_for(self, depth_m: NDArray[np.floating], intrinsics: CameraIntrinsics) -> CropResize:
@@ -404,9 +412,12 @@ class NetworkPredictor(GraspPredictor):
             postprocess_s=finished - inferred,
         )
 
+    def inference_path(self) -> str:
+        return f"{self.backend.name} (chosen by auto)" if self.backend_choice is not None else self.backend.name
+
     def _runs_on(self) -> str:
         weights = self.weights_path if self.weights_path is not None else "given in memory"
-        return f"weights {weights}, {self.backend.name} on {self.device}, symmetry {self.config.symmetry}"
+        return f"weights {weights}, {self.inference_path()} on {self.device}, symmetry {self.config.symmetry}"
 
 
 class GraspDetector(NetworkPredictor):
@@ -414,7 +425,8 @@ class GraspDetector(NetworkPredictor):
 
     ``backend`` and ``precision`` choose how the network runs (:func:`aegdn_core.backends.make_backend`):
     the default ``fused`` fp32 is exact to about 2e-5 and about 2.5x faster than eager PyTorch on a CPU;
-    ``compiled`` bf16 is the fastest where AMX and a compiler exist (see ``aegdn benchmark``).
+    ``compiled`` bf16 is the fastest where AMX and a compiler exist (see ``aegdn benchmark``); ``auto`` in
+    either measures which agreeing path is fastest here (:mod:`aegdn_core.backend_choice`).
     ``weights_path`` only names the checkpoint in :meth:`describe` (set by :meth:`from_checkpoint`).
     ``trained_crop_px`` (0: none) and ``input_metres_per_px`` (None: unknown) are what the weights were
     trained on, the crop in pixels and the scene size of one input pixel; they set the crop's side when the
@@ -427,8 +439,8 @@ class GraspDetector(NetworkPredictor):
         model_config: ModelConfig,
         config: DetectorConfig | None = None,
         device: str = "cpu",
-        backend: BackendKind = "fused",
-        precision: Precision = "fp32",
+        backend: BackendChoice = "fused",
+        precision: PrecisionChoice = "fp32",
         *,
         weights_path: Path | None = None,
         trained_crop_px: int = 0,
@@ -456,8 +468,8 @@ class GraspDetector(NetworkPredictor):
         weights: str | Path | None = None,
         config: DetectorConfig | None = None,
         device: str = "cpu",
-        backend: BackendKind = "fused",
-        precision: Precision = "fp32",
+        backend: BackendChoice = "fused",
+        precision: PrecisionChoice = "fp32",
     ) -> GraspDetector:
         """A detector with the weights of a checkpoint in our safe format (default: the shipped ones).
 

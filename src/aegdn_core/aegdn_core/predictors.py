@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from aegdn_core.backends import BackendKind, Precision
+from aegdn_core.backend_choice import BackendChoice, PrecisionChoice
 from aegdn_core.baseline import BlobGraspConfig, blob_grasp
 from aegdn_core.camera import CameraIntrinsics
 from aegdn_core.errors import InputError
@@ -321,8 +321,8 @@ def make_predictor(
     weights: str | os.PathLike[str] | None = None,
     config: DetectorConfig | None = None,
     device: str = "cpu",
-    backend: BackendKind = "fused",
-    precision: Precision = "fp32",
+    backend: BackendChoice = "fused",
+    precision: PrecisionChoice = "fp32",
     seed: int = 0,
 ) -> GraspPredictor:
     """The predictor ``name`` (one of :data:`PREDICTOR_NAMES`) with ``weights`` for the networks.

@@ -16,7 +16,6 @@ from torch import nn
 from aegdn_core.benchmark import (
     BenchmarkConfig,
     BenchmarkResult,
-    _agreement,
     _head_convs,
     format_table,
     parse_backend_list,
@@ -26,7 +25,6 @@ from aegdn_core.benchmark import (
 from aegdn_core.checkpoint import save_checkpoint
 from aegdn_core.cli import main
 from aegdn_core.model import ModelConfig, build_model
-from aegdn_core.postprocess import PostprocessConfig
 
 TINY = {"input_size": 24, "dense_layers": 2, "warmup": 1, "repeats": 2, "scenes": 2, "progress": False}
 REQUIRED_KEYS = {"eager_fp32_ms", "best_ms", "best_backend", "ratio_to_eager_fp32"}
@@ -168,50 +166,6 @@ def test_synthetic_scene_is_a_deterministic_rgbd_frame_with_objects_above_the_ta
     # Objects stand 2-12 cm above a table 0.55-0.8 m away.
     assert 0.4 < valid.min() < valid.max() < 0.9
     assert valid.max() - valid.min() > 0.02
-
-
-class _Shifted:
-    """A fake backend whose quality peak sits elsewhere: its top-1 grasp must not match."""
-
-    name = "shifted"
-
-    def __init__(self, maps: tuple[torch.Tensor, ...]) -> None:
-        quality = torch.zeros_like(maps[0])
-        quality[..., 5, 5] = 10.0
-        self._maps = (quality, *maps[1:])
-
-    def __call__(self, batch: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return self._maps
-
-
-def _peaked_maps() -> tuple[torch.Tensor, ...]:
-    quality = torch.zeros(1, 1, 48, 48)
-    quality[..., 30, 30] = 10.0
-    return quality, torch.ones(1, 1, 48, 48), torch.zeros(1, 1, 48, 48), torch.full((1, 1, 48, 48), 0.2)
-
-
-def test_agreement_counts_a_moved_top1_grasp_as_a_mismatch() -> None:
-    maps = _peaked_maps()
-    agreement = _agreement([maps], _Shifted(maps), [torch.zeros(1, 4, 48, 48)], PostprocessConfig())
-    assert agreement.top1_matches == 0
-    assert not agreement.passed
-    assert agreement.max_abs_error[0] == pytest.approx(10.0)
-    assert agreement.worst_iou < 0.9
-
-
-def test_agreement_of_identical_maps_is_complete() -> None:
-    maps = _peaked_maps()
-    agreement = _agreement([maps], lambda batch: maps, [torch.zeros(1, 4, 48, 48)], PostprocessConfig())
-    assert agreement.passed
-    assert agreement.top1_fraction == 1.0
-    assert agreement.worst_angle_deg == 0.0
-
-
-def test_two_zero_width_grasps_at_the_same_pixel_match() -> None:
-    quality, cos2, sin2, _ = _peaked_maps()
-    closed = (quality, cos2, sin2, torch.full_like(quality, -1.0))  # negative width: opening 0
-    agreement = _agreement([closed], lambda batch: closed, [torch.zeros(1, 4, 48, 48)], PostprocessConfig())
-    assert agreement.top1_fraction == 1.0
 
 
 def test_calibration_refuses_a_network_without_known_heads() -> None:

@@ -44,7 +44,7 @@ from visualization_msgs.msg import MarkerArray
 
 from aegdn_core.camera import CAMERA_FRAME, CameraIntrinsics
 from aegdn_core.errors import CheckpointError, InputError
-from aegdn_core.pipeline import Detection, GraspDetector, GraspPredictor
+from aegdn_core.pipeline import Detection, GraspDetector, GraspPredictor, NetworkPredictor
 from aegdn_core.pose_history import PoseHistory
 from aegdn_core.predictors import make_predictor
 from aegdn_core.transform_buffer import TransformError
@@ -69,7 +69,13 @@ from aegdn_ros.detector_params import (
     parameter_values,
     validate_parameter_changes,
 )
-from aegdn_ros.diagnostics import SKIPPED_FRAME_SETS_KEY, Level, PipelineDiagnostics, ThrottledErrorLog
+from aegdn_ros.diagnostics import (
+    INFERENCE_BACKEND_KEY,
+    SKIPPED_FRAME_SETS_KEY,
+    Level,
+    PipelineDiagnostics,
+    ThrottledErrorLog,
+)
 from aegdn_ros.errors import ConversionError
 from aegdn_ros.grasp_messages import best_grasp_pose, detection_to_grasp_array, grasp_markers
 from aegdn_ros.node_runner import run_node
@@ -280,7 +286,10 @@ class DetectorNode(Node):
     def _load(self) -> DetectorSettings:
         """The model of the parameters in force, loaded and warmed up (:class:`ParameterError` if unusable)."""
         config = config_from_values(parameter_values(self))
-        return DetectorSettings(config, load_detector(config))
+        detector = load_detector(config)
+        if isinstance(detector, NetworkPredictor) and detector.backend_choice is not None:
+            self.get_logger().info(detector.backend_choice.summary())
+        return DetectorSettings(config, detector)
 
     def _serve(self, settings: DetectorSettings) -> None:
         """Subscribe, advertise and start the inference thread with ``settings``."""
@@ -531,6 +540,8 @@ class DetectorNode(Node):
             "images left unpaired": self._pairer.unmatched_dropped,
             **self._extra_diagnostics(),
         }
+        if self._settings is not None and (path := self._settings.detector.inference_path()):
+            counters[INFERENCE_BACKEND_KEY] = path  # a lifecycle node has no model while unconfigured
         report = self._diagnostics.report(self.get_clock().now().to_msg(), time.monotonic(), counters)
         self._diagnostics_pub.publish(report)
 

@@ -23,7 +23,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 
-from aegdn_core.backends import BACKENDS, PRECISIONS
+from aegdn_core.backend_choice import BACKEND_CHOICES, PRECISION_CHOICES
 from aegdn_core.camera import matrix_from_xyz_quat
 from aegdn_core.errors import InputError
 from aegdn_core.grasp_checks import COLLISION_MODES, GraspCheckConfig
@@ -128,20 +128,23 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec("device", "cpu", "Torch device for inference.", read_only=True, constraints="cpu, cuda or cuda:N"),
     ParameterSpec(
         "backend",
-        "compiled",
-        "How the network runs: eager, folded (BatchNorm folded), fused (folded + merged heads + sub-pixel "
-        "transposed convolutions; exact, no start-up cost) or compiled (fused + torch.compile with frozen "
-        "weights: exact, the fastest exact path and the default; compiles for ~10 s at start-up, falls back to "
-        "fused where no compiler works). See `aegdn benchmark`.",
+        "auto",
+        "How the network runs: auto (the default: at the first start on a CPU, torch and weights, each "
+        "available path is checked against eager fp32 on synthetic frames and timed on the detector's batch; "
+        "the fastest that agrees is used and cached with its figures, see the log line and /diagnostics), "
+        "eager, folded (BatchNorm folded), fused (folded + merged heads + sub-pixel transposed convolutions; "
+        "exact, no start-up cost) or compiled (fused + torch.compile with frozen weights; compiles for ~10 s at "
+        "start-up, falls back to fused where no compiler works). See `aegdn benchmark`.",
         read_only=True,
-        constraints="one of " + ", ".join(BACKENDS),
+        constraints="one of " + ", ".join(BACKEND_CHOICES),
     ),
     ParameterSpec(
         "precision",
-        "fp32",
-        "fp32, or bf16 on CPUs with AMX / AVX512-BF16 (falls back to fp32 elsewhere, with a warning).",
+        "auto",
+        "auto (with backend auto: fp32, and bf16 where the CPU has AMX or AVX512-BF16, whichever agreeing path "
+        "is faster), fp32, or bf16 (falls back to fp32 where the CPU lacks it, with a warning).",
         read_only=True,
-        constraints="fp32 or bf16",
+        constraints="one of " + ", ".join(PRECISION_CHOICES),
     ),
     ParameterSpec(
         "input_size",
@@ -502,8 +505,8 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
     device = read_string(values, "device")
     if not _DEVICE_PATTERN.fullmatch(device):
         raise ParameterError(f"parameter 'device' must be cpu, cuda or cuda:N, got {device!r}")
-    backend = read_choice(values, "backend", BACKENDS)
-    precision = read_choice(values, "precision", PRECISIONS)
+    backend = read_choice(values, "backend", BACKEND_CHOICES)
+    precision = read_choice(values, "precision", PRECISION_CHOICES)
     base_frame = read_string(values, "base_frame")
     if not base_frame:
         raise ParameterError("parameter 'base_frame' must not be empty")

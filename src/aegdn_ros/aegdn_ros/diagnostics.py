@@ -24,6 +24,7 @@ __all__ = [
     "DEFAULT_LATENCY_SAMPLES",
     "DEFAULT_RATE_WINDOW_S",
     "END_TO_END_LATENCY_KEY",
+    "INFERENCE_BACKEND_KEY",
     "INFERENCE_LATENCY_KEY",
     "PROCESSING_LATENCY_KEY",
     "SKIPPED_FRAME_SETS_KEY",
@@ -43,6 +44,7 @@ INFERENCE_LATENCY_KEY = "inference latency"
 PROCESSING_LATENCY_KEY = "processing latency"
 END_TO_END_LATENCY_KEY = "end-to-end latency (stamp to publish)"
 SKIPPED_FRAME_SETS_KEY = "frame sets skipped (newest wins)"
+INFERENCE_BACKEND_KEY = "inference backend"
 _MS_PER_S = 1000.0
 
 

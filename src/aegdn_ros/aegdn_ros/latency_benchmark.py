@@ -14,16 +14,21 @@ the time the callback runs minus the time of publishing.
    time; the detector's own timings (its ``/diagnostics``) split the figure into its parts.
 3. **Soak**: ``--soak-rate`` Hz for ``--soak-seconds``: the share of frame sets answered, those the node
    skipped (newest wins, from its ``/diagnostics``), latency in the first and the second half, and the
-   detector's resident memory sampled every second, its growth measured after the first quarter.
+   detector's resident memory sampled every second. The soak is also cut into slices (:func:`soak_slice_bounds`:
+   whole minutes, or quarters of a soak under two minutes), each with its frame sets sent and answered, median and
+   p95 latency and the detector's memory at its end.
 
-No figure here is a pass/fail test: machines are shared and noisy. The tests check that the figures exist
-and add up; this command prints them.
+Four verdicts (:func:`soak_verdicts`, limits in :data:`SOAK_LIMITS`) judge the soak: memory growth after the
+first slice, the last slice's p95 against the first's, the share answered, and the soak's median against the
+forward time. They are reported, and only decide the exit status with ``--check``: machines are shared and noisy,
+so the tests check that the figures exist and add up, never the figures themselves.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -46,7 +51,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
-from aegdn_core.backends import BACKENDS, PRECISIONS
+from aegdn_core.backend_choice import BACKEND_CHOICES, PRECISION_CHOICES
 from aegdn_core.benchmark import process_memory_mib, synthetic_scene
 from aegdn_core.errors import AegdnError
 from aegdn_core.pipeline import DetectorConfig, GraspDetector, default_weights_path
@@ -64,7 +69,20 @@ from aegdn_ros.diagnostics import (
 )
 from aegdn_ros.processes import stop_process
 
-__all__ = ["LatencyConfig", "LatencyResult", "format_report", "main", "run_latency_benchmark"]
+__all__ = [
+    "SOAK_LIMITS",
+    "LatencyConfig",
+    "LatencyResult",
+    "SoakLimits",
+    "SoakSlice",
+    "Verdict",
+    "format_report",
+    "main",
+    "run_latency_benchmark",
+    "slice_soak",
+    "soak_slice_bounds",
+    "soak_verdicts",
+]
 
 NODE_TIMING_KEYS = (INFERENCE_LATENCY_KEY, PROCESSING_LATENCY_KEY, END_TO_END_LATENCY_KEY)
 """The detector's own timings, from its /diagnostics: they split the end-to-end figure into its parts."""
@@ -78,6 +96,14 @@ SENSOR_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
 WARM_UP_FRAME_SETS = 3
 """Sent and not counted before the paced phase: the node's first frames wait for its CameraInfo and first pass."""
 MEMORY_SAMPLE_PERIOD_S = 1.0
+SOAK_SLICE_S = 60.0
+"""The soak is reported per minute..."""
+MIN_LAST_SLICE_S = 30.0
+"""...and a last partial minute only when it lasts this long: a shorter one has too few frame sets to compare."""
+MIN_MINUTE_SLICES = 2
+"""A soak with fewer whole minutes than this is cut into SHORT_SOAK_SLICES equal slices instead, so that its first
+and last slices are still different stretches of time."""
+SHORT_SOAK_SLICES = 4
 SCENE_COUNT = 8
 DRAIN_S = 2.0
 
@@ -103,8 +129,10 @@ class LatencyConfig:
     """Extra ``NAME:=VALUE`` parameters for the detector (they may override the benchmark's own)."""
 
     def __post_init__(self) -> None:
-        if self.backend not in BACKENDS or self.precision not in PRECISIONS:
-            raise ValueError(f"unknown backend {self.backend}-{self.precision}: {BACKENDS} x {PRECISIONS}")
+        if self.backend not in BACKEND_CHOICES or self.precision not in PRECISION_CHOICES:
+            raise ValueError(
+                f"unknown backend {self.backend}-{self.precision}: {BACKEND_CHOICES} x {PRECISION_CHOICES}"
+            )
         if self.symmetry not in SYMMETRY_SETS:
             raise ValueError(f"unknown symmetry {self.symmetry!r}: one of {SYMMETRY_SETS}")
         for name in ("threads", "forward_repeats", "paced_frames"):
@@ -126,6 +154,129 @@ class LatencyStats:
     median_ms: float
     p95_ms: float
     max_ms: float
+
+
+@dataclass(frozen=True)
+class SoakLimits:
+    """What a soak must show to pass (issue #16); ``--check`` turns a miss into exit status 1."""
+
+    max_rss_growth_mib: float = 50.0
+    """The detector's resident memory, last sample minus the sample at the end of the first slice: below this."""
+    max_p95_increase: float = 0.20
+    """The last slice's p95 latency may exceed the first slice's by at most this fraction (being faster passes)."""
+    min_answered_share: float = 25 / 30
+    """Frame sets answered over the whole soak, as a share of those sent: at least 25 of every 30."""
+    max_median_to_forward: float = 2.0
+    """The soak's median latency at most this multiple of the model forward timed in the same run."""
+
+
+SOAK_LIMITS = SoakLimits()
+
+RSS_GROWTH = "rss_growth_mib"
+P95_LAST_OVER_FIRST = "p95_last_over_first"
+ANSWERED_SHARE = "answered_share"
+MEDIAN_OVER_FORWARD = "median_over_forward"
+
+
+@dataclass(frozen=True)
+class SoakSlice:
+    """One stretch of the soak: the frame sets sent in ``[start_s, end_s)`` seconds after it began."""
+
+    start_s: float
+    end_s: float
+    sent: int
+    latency: LatencyStats
+    """Of those frame sets that came back (its ``answered``)."""
+    rss_mib: float
+    """The detector's resident memory at the sample nearest the slice's end (NaN without samples)."""
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """One pass/fail judgement of the soak: ``value`` measured against ``limit`` (see :class:`SoakLimits`)."""
+
+    name: str
+    value: float
+    limit: float
+    passed: bool
+
+
+def soak_slice_bounds(soak_seconds: float) -> list[tuple[float, float]]:
+    """``(start_s, end_s)`` of each reported slice of a soak lasting ``soak_seconds``.
+
+    Whole minutes, plus the last partial minute if it lasts at least ``MIN_LAST_SLICE_S`` (frame sets sent after
+    the last reported slice count in the soak's totals only). A soak of fewer than ``MIN_MINUTE_SLICES`` whole
+    minutes is cut into ``SHORT_SOAK_SLICES`` equal slices instead.
+    """
+    if not soak_seconds > 0:
+        raise ValueError(f"soak_seconds must be positive, got {soak_seconds}")
+    whole_minutes = int(soak_seconds // SOAK_SLICE_S)
+    if whole_minutes < MIN_MINUTE_SLICES:
+        width_s = soak_seconds / SHORT_SOAK_SLICES
+        starts = [i * width_s for i in range(SHORT_SOAK_SLICES)]
+        return list(zip(starts, [*starts[1:], soak_seconds], strict=True))
+    bounds = [(i * SOAK_SLICE_S, (i + 1) * SOAK_SLICE_S) for i in range(whole_minutes)]
+    if soak_seconds - whole_minutes * SOAK_SLICE_S >= MIN_LAST_SLICE_S:
+        bounds.append((whole_minutes * SOAK_SLICE_S, soak_seconds))
+    return bounds
+
+
+def slice_soak(
+    sent_at_s: Sequence[float],
+    latencies_s: Sequence[float | None],
+    memory: Sequence[tuple[float, float]],
+    soak_seconds: float,
+) -> tuple[SoakSlice, ...]:
+    """The soak's figures per slice of :func:`soak_slice_bounds`.
+
+    ``sent_at_s[i]`` is when frame set ``i`` was sent (seconds after the soak began), ``latencies_s[i]`` its latency
+    or None if it never came back; ``memory`` holds ``(seconds after the soak began, MiB)`` samples.
+    """
+    if len(sent_at_s) != len(latencies_s):
+        raise ValueError(f"{len(sent_at_s)} send times but {len(latencies_s)} latencies")
+    slices = []
+    for start_s, end_s in soak_slice_bounds(soak_seconds):
+        inside = [latency for sent, latency in zip(sent_at_s, latencies_s, strict=True) if start_s <= sent < end_s]
+        nearest = min(memory, key=lambda sample: abs(sample[0] - end_s), default=(end_s, float("nan")))
+        answered = [latency for latency in inside if latency is not None]
+        slices.append(SoakSlice(start_s, end_s, len(inside), _stats(answered), nearest[1]))
+    return tuple(slices)
+
+
+def _ratio(numerator: float, denominator: float) -> float:
+    """NaN where the denominator gives no answer (zero or NaN), so the verdict fails instead of raising."""
+    return numerator / denominator if denominator and math.isfinite(denominator) else float("nan")
+
+
+def soak_verdicts(
+    slices: Sequence[SoakSlice],
+    last_rss_mib: float,
+    sent: int,
+    answered: int,
+    median_ms: float,
+    forward_ms: float,
+    limits: SoakLimits = SOAK_LIMITS,
+) -> tuple[Verdict, ...]:
+    """The four verdicts of :class:`SoakLimits` on a soak's slices and totals; a figure that is NaN fails.
+
+    ``last_rss_mib`` is the detector's last memory sample (after the soak drained), ``sent``/``answered``/``median_ms``
+    the whole soak's, ``forward_ms`` the forward timed in the same run.
+    """
+    if not slices:
+        raise ValueError("a soak has at least one slice")
+    first, last = slices[0], slices[-1]
+    growth_mib = last_rss_mib - first.rss_mib
+    p95_ratio = _ratio(last.latency.p95_ms, first.latency.p95_ms)
+    max_p95_ratio = 1.0 + limits.max_p95_increase
+    share = _ratio(answered, sent)
+    median_ratio = _ratio(median_ms, forward_ms)
+    max_median_ratio = limits.max_median_to_forward
+    return (
+        Verdict(RSS_GROWTH, growth_mib, limits.max_rss_growth_mib, growth_mib < limits.max_rss_growth_mib),
+        Verdict(P95_LAST_OVER_FIRST, p95_ratio, max_p95_ratio, p95_ratio <= max_p95_ratio),
+        Verdict(ANSWERED_SHARE, share, limits.min_answered_share, share >= limits.min_answered_share),
+        Verdict(MEDIAN_OVER_FORWARD, median_ratio, max_median_ratio, median_ratio <= max_median_ratio),
+    )
 
 
 @dataclass(frozen=True)
@@ -151,9 +302,13 @@ class LatencyResult:
     soak_skipped_by_node: int
     node_timings: dict[str, str]
     """The detector's own view at the end of the paced phase (its /diagnostics)."""
+    soak_slices: tuple[SoakSlice, ...]
     memory_mib: tuple[float, ...]
+    memory_sampled_at_s: tuple[float, ...]
+    """When each ``memory_mib`` sample was taken, seconds after the soak began (the last after it drained)."""
     memory_growth_mib: float
-    """Last sample minus the sample at the end of the soak's first quarter (warm-up excluded)."""
+    """Last sample minus the sample at the end of the soak's first slice (the detector's warm-up excluded)."""
+    verdicts: tuple[Verdict, ...]
 
 
 def _stats(latencies_s: Sequence[float]) -> LatencyStats:
@@ -269,6 +424,11 @@ class _Client:
         with self._lock:
             return [self._latencies[s] for s in stamps if s in self._latencies]
 
+    def latency_or_none(self, stamps: Sequence[int]) -> list[float | None]:
+        """One entry per stamp: its latency, or None where no pose answered it."""
+        with self._lock:
+            return [self._latencies.get(s) for s in stamps]
+
     def close(self) -> None:
         self._executor.shutdown()
         self.node.destroy_node()
@@ -311,22 +471,36 @@ def _paced(client: _Client, config: LatencyConfig) -> list[int]:
     return stamps
 
 
-def _soak(client: _Client, config: LatencyConfig, pid: int) -> tuple[list[int], list[float]]:
+@dataclass(frozen=True)
+class _SoakRecord:
+    stamps: list[int]
+    sent_at_s: list[float]
+    """Seconds after the soak began, one per stamp."""
+    memory: list[tuple[float, float]]
+    """(seconds after the soak began, the detector's resident MiB); the last one after draining."""
+
+
+def _soak(client: _Client, config: LatencyConfig, process: subprocess.Popen, pid: int) -> _SoakRecord:
     period_s = 1.0 / config.soak_rate_hz
-    stamps: list[int] = []
-    memory: list[float] = []
+    record = _SoakRecord([], [], [])
     started = time.monotonic()
     next_sample = started
     while (now := time.monotonic()) - started < config.soak_seconds:
         if now >= next_sample:
-            memory.append(process_memory_mib(pid))
+            # Checked once a sample, not per frame set: a detector that died would otherwise cost a whole soak.
+            if process.poll() is not None:
+                raise RuntimeError(f"the detector exited with status {process.returncode} during the soak")
+            record.memory.append((now - started, process_memory_mib(pid)))
             next_sample += MEMORY_SAMPLE_PERIOD_S
-        stamps.append(client.publish())
+        record.sent_at_s.append(now - started)
+        record.stamps.append(client.publish())
         # Absolute schedule: a slow publish shortens the next sleep instead of lowering the rate.
-        time.sleep(max(0.0, started + len(stamps) * period_s - time.monotonic()))
+        time.sleep(max(0.0, started + len(record.stamps) * period_s - time.monotonic()))
+    # The last slice's memory is read as the soak ends, before draining lets the node go idle.
+    record.memory.append((time.monotonic() - started, process_memory_mib(pid)))
     time.sleep(DRAIN_S)
-    memory.append(process_memory_mib(pid))
-    return stamps, memory
+    record.memory.append((time.monotonic() - started, process_memory_mib(pid)))
+    return record
 
 
 def run_latency_benchmark(config: LatencyConfig, log_path: Path | None = None) -> LatencyResult:
@@ -347,10 +521,16 @@ def run_latency_benchmark(config: LatencyConfig, log_path: Path | None = None) -
         time.sleep(DRAIN_S)
         skipped_before = client.skipped_by_node
         node_timings = dict(client.node_timings)
-        soak_stamps, memory = _soak(client, config, _node_pid(process.pid))
+        soak_record = _soak(client, config, process, _node_pid(process.pid))
+        soak_stamps = soak_record.stamps
         half = len(soak_stamps) // 2
-        quarter = max(1, len(memory) // 4)
         paced = _stats(client.latencies(paced_stamps))
+        soak = _stats(client.latencies(soak_stamps))
+        slices = slice_soak(
+            soak_record.sent_at_s, client.latency_or_none(soak_stamps), soak_record.memory, config.soak_seconds
+        )
+        last_rss_mib = soak_record.memory[-1][1]
+        verdicts = soak_verdicts(slices, last_rss_mib, len(soak_stamps), soak.answered, soak.median_ms, forward_ms)
         return LatencyResult(
             weights=config.weights or str(default_weights_path()),
             backend=config.backend,
@@ -365,13 +545,16 @@ def run_latency_benchmark(config: LatencyConfig, log_path: Path | None = None) -
             paced_ratio_to_forward=paced.median_ms / forward_ms,
             soak_rate_hz=config.soak_rate_hz,
             soak_sent=len(soak_stamps),
-            soak=_stats(client.latencies(soak_stamps)),
+            soak=soak,
             soak_first_half=_stats(client.latencies(soak_stamps[:half])),
             soak_second_half=_stats(client.latencies(soak_stamps[half:])),
             soak_skipped_by_node=client.skipped_by_node - skipped_before,
             node_timings=node_timings,
-            memory_mib=tuple(memory),
-            memory_growth_mib=memory[-1] - memory[min(quarter, len(memory) - 1)],
+            soak_slices=slices,
+            memory_mib=tuple(mib for _, mib in soak_record.memory),
+            memory_sampled_at_s=tuple(at_s for at_s, _ in soak_record.memory),
+            memory_growth_mib=last_rss_mib - slices[0].rss_mib,
+            verdicts=verdicts,
         )
     finally:
         client.close()
@@ -379,6 +562,46 @@ def run_latency_benchmark(config: LatencyConfig, log_path: Path | None = None) -
         stop_process(process)
         if log_path is not None:
             log.close()
+
+
+def _by_minute(slices: Sequence[SoakSlice]) -> bool:
+    """Whether :func:`soak_slice_bounds` cut the soak into minutes (a short soak's slices all end before one)."""
+    return slices[0].end_s == SOAK_SLICE_S
+
+
+def _slice_lines(result: LatencyResult) -> list[str]:
+    slices = result.soak_slices
+    by_minute = _by_minute(slices)
+    title = "soak by minute" if by_minute else f"soak in {len(slices)} slices"
+    lines = [f"{title:<22} {'sent':>5} {'answered':>8} {'median ms':>10} {'p95 ms':>8} {'RSS MiB':>8}"]
+    for item in slices:
+        span = f"{item.start_s:.0f}-{item.end_s:.0f} s" if by_minute else f"{item.start_s:.1f}-{item.end_s:.1f} s"
+        lines.append(
+            f"  {span:<20} {item.sent:>5} {item.latency.answered:>8} {item.latency.median_ms:>10.1f} "
+            f"{item.latency.p95_ms:>8.1f} {item.rss_mib:>8.1f}"
+        )
+    return lines
+
+
+def _verdict_lines(result: LatencyResult) -> list[str]:
+    first, last = result.soak_slices[0], result.soak_slices[-1]
+    slice_name = "minute" if _by_minute(result.soak_slices) else "slice"
+    details = {
+        RSS_GROWTH: lambda v: (
+            f"{v.value:+.1f} MiB (last sample {result.memory_mib[-1]:.1f}, end of the first {slice_name} "
+            f"{first.rss_mib:.1f}) < {v.limit:g} MiB"
+        ),
+        P95_LAST_OVER_FIRST: lambda v: (
+            f"{v.value:.2f} (p95 of the last {slice_name} {last.latency.p95_ms:.1f} ms, of the first "
+            f"{first.latency.p95_ms:.1f} ms) <= {v.limit:.2f}"
+        ),
+        ANSWERED_SHARE: lambda v: f"{v.value:.3f} ({result.soak.answered} of {result.soak_sent}) >= {v.limit:.3f}",
+        MEDIAN_OVER_FORWARD: lambda v: (
+            f"{v.value:.2f} (soak median {result.soak.median_ms:.1f} ms, forward {result.forward_ms:.1f} ms) "
+            f"<= {v.limit:.2f}"
+        ),
+    }
+    return [f"verdict {v.name:<20} {'pass' if v.passed else 'FAIL'}  {details[v.name](v)}" for v in result.verdicts]
 
 
 def format_report(result: LatencyResult) -> str:
@@ -392,6 +615,7 @@ def format_report(result: LatencyResult) -> str:
 
     w, h = result.image_size
     half = result.soak_sent // 2
+    memory = result.memory_mib
     return "\n".join(
         [
             f"detector end to end: {w}x{h} rgb8 + 32FC1 published here -> /grasp_pose received here",
@@ -405,9 +629,11 @@ def format_report(result: LatencyResult) -> str:
             line("  first half", result.soak_first_half, half),
             line("  second half", result.soak_second_half, result.soak_sent - half),
             f"{'':<22} skipped by the node (newest wins): {result.soak_skipped_by_node}",
-            f"detector resident memory (MiB, every {MEMORY_SAMPLE_PERIOD_S:g} s): "
-            + " ".join(f"{m:.0f}" for m in result.memory_mib)
-            + f"; growth after the first quarter {result.memory_growth_mib:+.1f} MiB",
+            f"detector resident memory (MiB, {len(memory)} samples every {MEMORY_SAMPLE_PERIOD_S:g} s): first "
+            f"{memory[0]:.1f}, max {max(memory):.1f}, last {memory[-1]:.1f} (after draining); growth after the "
+            f"first slice {result.memory_growth_mib:+.1f} MiB",
+            *_slice_lines(result),
+            *_verdict_lines(result),
         ]
     )
 
@@ -416,8 +642,8 @@ def _parser() -> argparse.ArgumentParser:
     defaults = LatencyConfig()
     parser = argparse.ArgumentParser(prog="latency_benchmark", description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
-    parser.add_argument("--backend", choices=BACKENDS, default=defaults.backend)
-    parser.add_argument("--precision", choices=PRECISIONS, default=defaults.precision)
+    parser.add_argument("--backend", choices=BACKEND_CHOICES, default=defaults.backend)
+    parser.add_argument("--precision", choices=PRECISION_CHOICES, default=defaults.precision)
     parser.add_argument(
         "--symmetry", choices=SYMMETRY_SETS, default=defaults.symmetry, help="the detector's symmetry averaging"
     )
@@ -432,11 +658,15 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--log", type=Path, default=None, help="write the detector's output here")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    parser.add_argument(
+        "--check", action="store_true", help="exit status 1 when a soak verdict fails (a benchmark that can fail)"
+    )
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point; exit status 1 with one line when the detector cannot be run."""
+    """Command-line entry point; exit status 1 with one line when the detector cannot be run, or with ``--check``
+    when a soak verdict fails."""
     args = _parser().parse_args(argv)
     try:
         config = LatencyConfig(
@@ -457,6 +687,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.write(f"latency_benchmark: {err}\n")
         return 1
     sys.stdout.write((json.dumps(asdict(result), indent=2) if args.json else format_report(result)) + "\n")
+    failed = [verdict.name for verdict in result.verdicts if not verdict.passed]
+    if args.check and failed:
+        sys.stderr.write(f"latency_benchmark: failed verdicts: {', '.join(failed)}\n")
+        return 1
     return 0
 
 

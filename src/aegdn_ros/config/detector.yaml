@@ -8,8 +8,8 @@
     weights: ""                 # the model's weights; empty = AE-GDN's shipped / GR-ConvNet's peer weights (ggcnn needs one)
     modality: ""                # depth | rgb | rgbd; empty = the checkpoint's (AE-GDN only)
     device: "cpu"               # cpu | cuda | cuda:N
-    backend: "compiled"         # eager, folded, fused (exact) or compiled (exact, fastest, default; ~10 s compile at start-up)
-    precision: "fp32"           # fp32, or bf16 on CPUs with AMX / AVX512-BF16
+    backend: "auto"             # auto (fastest agreeing path, measured once per CPU/torch/weights and cached) | eager | folded | fused | compiled
+    precision: "auto"           # auto | fp32 | bf16 (AMX / AVX512-BF16 CPUs)
     input_size: 0               # px, multiple of 12; 0 = the checkpoint's (AE-GDN only)
     symmetry: "rotations"       # none | rotations (4 passes, default) | dihedral (8): maps averaged over turned copies
     # Where to look and which grasps to keep

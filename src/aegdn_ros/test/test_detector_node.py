@@ -41,6 +41,7 @@ from aegdn_core.checkpoint import save_checkpoint
 from aegdn_core.model import ModelConfig, build_model
 from aegdn_interfaces.msg import GraspArray
 from aegdn_interfaces.srv import Detect
+from aegdn_ros.diagnostics import INFERENCE_BACKEND_KEY
 from aegdn_ros.processes import stop_process
 
 PARAMS_FILE = Path(__file__).resolve().parents[1] / "config" / "detector.yaml"
@@ -444,6 +445,21 @@ def test_frames_before_any_camera_info_are_reported_and_then_served(detector: De
     assert status is not None
     assert status.level == DiagnosticStatus.ERROR
     detector.harness.serve(good_frames())
+
+
+def test_the_default_auto_backend_logs_its_choice_and_reports_it_in_diagnostics(detector: Detector) -> None:
+    line = detector.log.wait_for(r"auto backend: \S+-(fp32|bf16) \(measured", since=0, timeout_s=WAIT_S)
+    assert line is not None, "no line saying what the auto backend chose"
+    chosen = re.search(r"auto backend: (\S+)", line).group(1)
+    assert f"{chosen} " in line.partition("torch")[2], "the winner is among the candidates it lists with figures"
+
+    def reports_backend(array: DiagnosticArray) -> bool:
+        return any(v.key == INFERENCE_BACKEND_KEY for s in array.status for v in s.values)
+
+    array = detector.harness.diagnostics.wait_for(reports_backend, since=0, timeout_s=WAIT_S)
+    assert array is not None, "no /diagnostics value naming the inference backend"
+    value = next(v.value for s in array.status for v in s.values if v.key == INFERENCE_BACKEND_KEY)
+    assert value == f"{chosen} (chosen by auto)"
 
 
 def test_the_grasp_pose_comes_in_the_base_frame_with_the_image_stamp(detector: Detector) -> None:
