@@ -46,6 +46,7 @@ __all__ = [
     "BACKENDS",
     "BF16_MIN_CHANNELS",
     "PRECISIONS",
+    "SPEED_FLAGS",
     "BackendKind",
     "CpuDescription",
     "CpuFeatures",

@@ -13,6 +13,7 @@ import pytest
 import torch
 from torch import nn
 
+from aegdn_core.backends import SPEED_FLAGS
 from aegdn_core.benchmark import (
     BenchmarkConfig,
     BenchmarkResult,
@@ -43,6 +44,10 @@ def test_json_has_the_required_top_level_keys_and_a_consistent_ratio() -> None:
     assert data["eager_fp32_ms"] > 0
     assert math.isclose(data["ratio_to_eager_fp32"], data["best_ms"] / data["eager_fp32_ms"])
     assert data["environment"]["threads"] == 2
+    cpu = data["environment"]["cpu"]
+    assert cpu["model"]
+    assert set(cpu["flags"]) <= set(SPEED_FLAGS)
+    assert cpu["capability"] == torch.backends.cpu.get_cpu_capability()
 
 
 def test_every_network_reports_every_backend_with_its_agreement() -> None:
