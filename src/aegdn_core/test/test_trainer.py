@@ -25,7 +25,7 @@ from aegdn_core.model import ModelConfig, build_model
 from aegdn_core.pipeline import INPUT_SCALE_METADATA_KEY
 from aegdn_core.training import trainer
 from aegdn_core.training.data import write_jacquard_view
-from aegdn_core.training.trainer import TrainConfig, TrainResult, resolve_device, train
+from aegdn_core.training.trainer import TrainConfig, TrainResult, _distillation_term, _Teacher, resolve_device, train
 
 IMAGE_PX = 48
 
@@ -401,3 +401,37 @@ def test_two_cpu_ranks_train_with_distributed_data_parallel_and_resume(tmp_path:
     assert completed.stdout.count("RESULT 2 2") == 2
     lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [(line["epoch"], line["step"], line["test_images"]) for line in lines] == [(1, 1, 2), (2, 2, 2)]
+
+
+def test_the_distillation_term_is_zero_for_the_teachers_own_single_pass_and_not_for_its_average() -> None:
+    torch.manual_seed(0)
+    teacher = build_model(ModelConfig(dense_layers=1, input_size=24)).eval()
+    inputs = torch.randn(2, 4, 24, 24)
+    with torch.no_grad():
+        outputs = [o.float() for o in teacher(inputs)]
+    itself = _distillation_term(outputs, inputs, _Teacher(teacher, "none", 1.0), "fp32")
+    averaged = _distillation_term(outputs, inputs, _Teacher(teacher, "rotations", 1.0), "fp32")
+    assert float(itself) == pytest.approx(0.0, abs=1e-9)
+    # A random network is far from rotation-consistent: its four-copy average differs from its single pass.
+    assert float(averaged) > 1e-4
+
+
+def test_distillation_pulls_the_single_pass_towards_the_teachers_average(
+    tmp_path: Path, dataset: JacquardDataset
+) -> None:
+    teacher = train(_config(tmp_path / "teacher", epochs=1, seed=3), dataset).last_checkpoint
+    student = train(
+        _config(tmp_path / "student", epochs=8, learning_rate=3e-3, init_weights=str(teacher),
+                distil_from=str(teacher), distil_weight=50.0),
+        dataset,
+    )  # fmt: skip
+    distil = [line["loss"]["distil"] for line in _metrics(student)]
+    assert distil[-1] < 0.7 * distil[0], distil
+    plain = _metrics(train(_config(tmp_path / "plain", epochs=1), dataset))[0]["loss"]
+    assert plain["distil"] == 0.0
+
+
+def test_distillation_refuses_a_teacher_of_another_architecture(tmp_path: Path, dataset: JacquardDataset) -> None:
+    teacher = train(_config(tmp_path / "teacher", epochs=1), dataset).last_checkpoint
+    with pytest.raises(CheckpointError, match="cannot distil from"):
+        train(_config(tmp_path / "student", dense_layers=2, distil_from=str(teacher)), dataset)

@@ -37,6 +37,7 @@ from typing import Any, Literal, get_args
 import numpy as np
 import torch
 import torch.distributed as dist
+import torch.nn.functional as F  # noqa: N812 - the universal alias
 from torch import Tensor, nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.optim import Adam, Optimizer
@@ -52,6 +53,7 @@ from aegdn_core.geometry import JACCARD_THRESHOLDS
 from aegdn_core.loss import LossConfig, LossTerms, aegdn_loss
 from aegdn_core.model import AEGDN, Modality, ModelConfig, build_model
 from aegdn_core.pipeline import CROP_METADATA_KEY, INPUT_SCALE_METADATA_KEY, DetectorConfig
+from aegdn_core.symmetry import SYMMETRY_SETS, SymmetrySet, symmetric_forward, symmetries
 from aegdn_core.training.data import SPLIT_KINDS, GraspTrainingData, SplitKind, TrainingBatch, collate, split_indices
 
 __all__ = [
@@ -83,6 +85,9 @@ TRAIN_STATE_FORMAT = "aegdn-train-state"
 TRAIN_STATE_VERSION = 1
 SECONDS_PER_MINUTE = 60.0
 LOSS_TERMS = LossTerms._fields
+TRAIN_TERMS = (*LOSS_TERMS, "distil")
+"""What each step reports: the loss's terms (``total`` includes the weighted distillation term) and the
+distillation term itself (0 without a teacher)."""
 _DEVICE_PATTERN = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 _EPOCH_SEED_STRIDE = 1_000_003
 """Shuffling seed of epoch e: seed * stride + e, distinct for every (seed, epoch) pair in practice."""
@@ -109,6 +114,10 @@ class TrainConfig:
     0 = no limit), ``output_dir``, ``resume`` (continue from ``output_dir``'s last checkpoint),
     ``init_weights`` (a fine-tune: start from this checkpoint's weights, same architecture, with a
     fresh optimiser, schedule and counters; a resumed run continues its own weights instead).
+    Distillation: ``distil_from`` (a checkpoint of the same architecture, "" = off) is a frozen teacher whose
+    maps, averaged over ``distil_symmetry``'s turned copies of each training input, the network also learns
+    to give in one pass, at ``distil_weight`` times a smooth-L1 term over the four maps (added to the total):
+    a single pass trained this way is rotation-consistent, so the detector need not average four copies.
     """
 
     modality: Modality = "rgbd"
@@ -140,6 +149,9 @@ class TrainConfig:
     output_dir: str = "runs/aegdn"
     resume: bool = False
     init_weights: str = ""
+    distil_from: str = ""
+    distil_symmetry: SymmetrySet = "rotations"
+    distil_weight: float = 1.0
     progress: bool = True
     tensorboard: bool = True
 
@@ -170,6 +182,14 @@ class TrainConfig:
             ),
             (self.precision in PRECISIONS, f"precision must be one of {PRECISIONS}, got {self.precision!r}"),
             (self.max_steps >= 0, f"max_steps must be >= 0 (0 = no limit), got {self.max_steps}"),
+            (
+                self.distil_symmetry in SYMMETRY_SETS,
+                f"distil_symmetry must be one of {SYMMETRY_SETS}, got {self.distil_symmetry!r}",
+            ),
+            (
+                math.isfinite(self.distil_weight) and self.distil_weight >= 0,
+                f"distil_weight must be >= 0, got {self.distil_weight}",
+            ),
             (
                 math.isfinite(self.max_minutes) and self.max_minutes >= 0,
                 f"max_minutes must be >= 0 (0 = no limit), got {self.max_minutes}",
@@ -400,6 +420,23 @@ def _load_initial_weights(weights: Path, model: AEGDN, config: TrainConfig) -> N
     )
 
 
+@dataclass(frozen=True)
+class _Teacher:
+    """A frozen network whose symmetry-averaged maps the trained one also learns to give in one pass."""
+
+    model: nn.Module
+    symmetry: SymmetrySet
+    weight: float
+
+
+def _distillation_term(outputs: list[Tensor], inputs: Tensor, teacher: _Teacher, precision: str) -> Tensor:
+    """Smooth-L1 between the network's four maps and the teacher's, averaged over the maps."""
+    with torch.no_grad(), torch.autocast(inputs.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+        targets = symmetric_forward(teacher.model, inputs, symmetries(teacher.symmetry))
+    terms = [F.smooth_l1_loss(output, target.float()) for output, target in zip(outputs, targets, strict=True)]
+    return torch.stack(terms).mean()
+
+
 def _train_step(
     net: nn.Module,
     optimizer: Optimizer,
@@ -408,22 +445,26 @@ def _train_step(
     device: torch.device,
     precision: str,
     step: int,
+    teacher: _Teacher | None = None,
 ) -> Tensor:
-    """One optimizer step; returns the detached loss terms ``[6]`` (total first)."""
+    """One optimizer step; returns the detached terms ``[len(TRAIN_TERMS)]`` (total first)."""
     inputs = batch.inputs.to(device, non_blocking=True)
     targets = [t.to(device, non_blocking=True) for t in batch.targets]
     rectangles = [r.to(device, non_blocking=True) for r in batch.rectangles]
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
         outputs = net(inputs)
     # The geometry of the GIoU term needs float32 even when the network ran in bfloat16.
-    terms = aegdn_loss([o.float() for o in outputs], targets, rectangles, loss_config)
-    values = torch.stack([term.detach() for term in terms])
+    outputs = [o.float() for o in outputs]
+    terms = aegdn_loss(outputs, targets, rectangles, loss_config)
+    distil = _distillation_term(outputs, inputs, teacher, precision) if teacher is not None else terms.total * 0.0
+    total = terms.total + (teacher.weight * distil if teacher is not None else 0.0)
+    values = torch.stack([total.detach(), *(term.detach() for term in terms[1:]), distil.detach()])
     if not bool(torch.isfinite(values).all()):
         raise AegdnError(
-            f"the loss became non-finite at step {step + 1}: {dict(zip(LOSS_TERMS, values.tolist(), strict=True))}"
+            f"the loss became non-finite at step {step + 1}: {dict(zip(TRAIN_TERMS, values.tolist(), strict=True))}"
         )
     optimizer.zero_grad(set_to_none=True)
-    terms.total.backward()
+    total.backward()
     optimizer.step()
     return values
 
@@ -567,6 +608,13 @@ class _Run:
             if config.init_weights:
                 _load_initial_weights(Path(config.init_weights), self.model, config)
             self.progress = _Progress()
+        self.teacher: _Teacher | None = None
+        if config.distil_from:
+            teacher = _load_matching(Path(config.distil_from), config, f"cannot distil from {config.distil_from}: it")
+            self.teacher = _Teacher(teacher.model.to(self.device).eval().requires_grad_(False),
+                                    config.distil_symmetry, config.distil_weight)  # fmt: skip
+            _LOG.info("distilling %s's %s average into one pass (weight %g)", config.distil_from,
+                      config.distil_symmetry, config.distil_weight)  # fmt: skip
         self.previous_elapsed_s = self.progress.elapsed_s
         self.previous_train_s = self.progress.train_s
         self.train_s = 0.0
@@ -634,7 +682,7 @@ class _Run:
         else:
             self.generator.manual_seed(self.config.seed * _EPOCH_SEED_STRIDE + epoch)
         learning_rate = float(self.optimizer.param_groups[0]["lr"])
-        sums = torch.zeros(len(LOSS_TERMS), dtype=torch.float64)
+        sums = torch.zeros(len(TRAIN_TERMS), dtype=torch.float64)
         batches = 0
         reason = ""
         self.net.train()
@@ -650,6 +698,7 @@ class _Run:
                 self.device,
                 self.config.precision,
                 self.progress.step,
+                self.teacher,
             )
             self.progress.step += 1
             batches += 1
@@ -668,7 +717,7 @@ class _Run:
             torch.cat([sums, torch.tensor([float(batches)], dtype=torch.float64)]), self.ranks, self.device
         )
         count = max(float(totals[-1]), 1.0)
-        return {name: float(v) / count for name, v in zip(LOSS_TERMS, totals[:-1], strict=True)}, learning_rate, reason
+        return {name: float(v) / count for name, v in zip(TRAIN_TERMS, totals[:-1], strict=True)}, learning_rate, reason
 
     def _finish_epoch(
         self, epoch: int, mean_loss: dict[str, float], learning_rate: float, reason: str
