@@ -1,10 +1,11 @@
-"""The ``aegdn train``, ``aegdn evaluate`` and ``aegdn predict`` sub-commands.
+"""The ``aegdn train``, ``aegdn evaluate``, ``aegdn predict`` and ``aegdn export`` sub-commands.
 
 Each handler parses its arguments into the core's typed configs, calls the library, and writes its
 result to standard output (``--json``: one JSON object). Failures of the library are reported on
 standard error, on one line: exit status 1 for a dataset or input that cannot be used, 2 for an
 invalid setting or a weights file that cannot be used (missing, truncated, damaged, a pickle that is not
-weights only, tensors that do not fit the model).
+weights only, tensors that do not fit the model). ``export`` also exits with 2 when a package it needs is
+missing or the exported file does not compute what eager fp32 computes.
 """
 
 from __future__ import annotations
@@ -28,6 +29,14 @@ from aegdn_core.datasets import read_depth_tiff, read_rgb_image
 from aegdn_core.datasets.jacquard import JacquardDepth
 from aegdn_core.errors import AegdnError, CheckpointError, InputError
 from aegdn_core.evaluation import EvaluationResult, evaluate, evaluate_predictor, save_prediction_grid, threshold_key
+from aegdn_core.export import (
+    EXPORT_FORMATS,
+    ExportCheckError,
+    ExportConfig,
+    ExportDependencyError,
+    describe_export,
+    export_onnx,
+)
 from aegdn_core.geometry import JACCARD_THRESHOLDS
 from aegdn_core.modality import MODALITIES
 from aegdn_core.pipeline import INPUT_SCALES, Detection, DetectorConfig, GraspDetector, default_weights_path
@@ -128,6 +137,9 @@ def _train_command(args: argparse.Namespace) -> int:
         output_dir=str(args.out),
         resume=args.resume,
         init_weights=str(args.init_weights) if args.init_weights else "",
+        distil_from=str(args.distil_from) if args.distil_from else "",
+        distil_symmetry=args.distil_symmetry,
+        distil_weight=args.distil_weight,
         progress=not args.no_progress,
     )
     dataset = open_dataset(args.dataset, args.root, args.depth_map)
@@ -176,6 +188,14 @@ def _add_train_parser(subparsers: Any) -> None:
     parser.add_argument("--max-steps", type=int, default=d.max_steps, help="stop after this many steps (0: no limit)")
     parser.add_argument("--max-minutes", type=float, default=d.max_minutes, help="stop after this long (0: no limit)")
     parser.add_argument("--precision", choices=PRECISIONS, default=d.precision)
+    parser.add_argument(
+        "--distil-from", type=Path, default=None,
+        help="teacher checkpoint (same architecture) whose symmetry-averaged maps the network learns in one pass",
+    )
+    parser.add_argument("--distil-symmetry", choices=SYMMETRY_SETS, default=d.distil_symmetry,
+                        help="the copies the teacher averages")
+    parser.add_argument("--distil-weight", type=float, default=d.distil_weight,
+                        help="weight of the distillation term in the total loss")
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--out", type=Path, default=Path(d.output_dir), help="output folder")
     parser.add_argument("--resume", action="store_true", help="continue from the output folder's last checkpoint")
@@ -417,8 +437,50 @@ def _add_predict_parser(subparsers: Any) -> None:
     parser.set_defaults(handler=_guarded("predict", _predict_command))
 
 
+def _export_command(args: argparse.Namespace) -> int:
+    config = ExportConfig(
+        weights=args.weights or default_weights_path(),
+        out=args.out,
+        opset=args.opset,
+        input_size=args.input_size,
+        check_scenes=args.check_scenes,
+    )
+    try:
+        result = export_onnx(config)
+    except (ExportDependencyError, ExportCheckError) as err:
+        sys.stderr.write(f"aegdn export: {err}\n")
+        return EXIT_BAD_SETTING
+    for line in describe_export(result):
+        _write(line)
+    return 0
+
+
+def _add_export_parser(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "export", help="write the network as an ONNX file, checked against eager fp32 before it is kept"
+    )
+    parser.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the shipped weights)")
+    parser.add_argument("--out", type=Path, required=True, help="ONNX file to write")
+    parser.add_argument("--format", choices=EXPORT_FORMATS, default=EXPORT_FORMATS[0], help="file format")
+    parser.add_argument("--opset", type=int, default=ExportConfig.opset, help="ONNX opset version")
+    parser.add_argument(
+        "--input-size",
+        type=int,
+        default=ExportConfig.input_size,
+        help="network input side in pixels, a multiple of 12 (0: the checkpoint's)",
+    )
+    parser.add_argument(
+        "--check-scenes",
+        type=int,
+        default=ExportConfig.check_scenes,
+        help="synthetic scenes whose top-1 grasps must match eager fp32's",
+    )
+    parser.set_defaults(handler=_guarded("export", _export_command))
+
+
 def register(subparsers: Any) -> None:
-    """Add ``train``, ``evaluate`` and ``predict`` to the ``aegdn`` parser's sub-commands."""
+    """Add ``train``, ``evaluate``, ``predict`` and ``export`` to the ``aegdn`` parser's sub-commands."""
     _add_train_parser(subparsers)
     _add_evaluate_parser(subparsers)
     _add_predict_parser(subparsers)
+    _add_export_parser(subparsers)

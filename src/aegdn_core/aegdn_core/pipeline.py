@@ -64,6 +64,7 @@ __all__ = [
     "InputScale",
     "NetworkPredictor",
     "default_weights_path",
+    "metadata_number",
 ]
 
 _LOG = logging.getLogger(__name__)
@@ -88,7 +89,7 @@ def default_weights_path() -> Path:
     return _SHIPPED_WEIGHTS
 
 
-def _metadata_number(metadata: dict[str, str], key: str, source: Path) -> float | None:
+def metadata_number(metadata: dict[str, str], key: str, source: Path) -> float | None:
     """A checkpoint's numeric metadata entry; None when it is absent."""
     text = metadata.get(key, "")
     if not text:
@@ -480,8 +481,8 @@ class GraspDetector(NetworkPredictor):
         """
         source = Path(weights) if weights else default_weights_path()
         loaded = load_checkpoint(source, device="cpu")
-        trained_crop_px = _metadata_number(loaded.metadata, CROP_METADATA_KEY, source)
-        metres_per_px = _metadata_number(loaded.metadata, INPUT_SCALE_METADATA_KEY, source)
+        trained_crop_px = metadata_number(loaded.metadata, CROP_METADATA_KEY, source)
+        metres_per_px = metadata_number(loaded.metadata, INPUT_SCALE_METADATA_KEY, source)
         detector = cls(
             loaded.model,
             loaded.config,

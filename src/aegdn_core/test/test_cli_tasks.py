@@ -360,7 +360,7 @@ def test_every_subcommand_is_registered() -> None:
     parser = argparse.ArgumentParser(prog="aegdn")
     commands = parser.add_subparsers(dest="command")
     cli_tasks.register(commands)
-    assert set(commands.choices) == {"train", "evaluate", "predict"}
+    assert set(commands.choices) == {"train", "evaluate", "predict", "export"}
     assert math.isfinite(parser.parse_args(["train", "--dataset", "cornell", "--root", "x"]).lr)
 
 
