@@ -67,7 +67,9 @@ from aegdn_core.backends import (
 )
 from aegdn_core.checkpoint import load_checkpoint
 from aegdn_core.complexity import count_macs, count_parameters
+from aegdn_core.export import ExportError
 from aegdn_core.model import AEGDN, ModelConfig, build_model
+from aegdn_core.onnx_backends import ONNX_KINDS, OnnxRuntimeBackend, make_onnx_backends
 from aegdn_core.peers import GGCNN, GGCNNConfig, GRConvNet, GRConvNetConfig, build_ggcnn, build_grconvnet
 from aegdn_core.pipeline import default_weights_path
 from aegdn_core.postprocess import PostprocessConfig, detect_grasps
@@ -126,6 +128,8 @@ class BenchmarkConfig:
     peer_scenes: int = 20
     device: str = "cpu"
     backends: tuple[tuple[str, str], ...] = DEFAULT_BACKENDS
+    runtimes: tuple[str, ...] = ONNX_KINDS
+    """Other runtimes timed beside AE-GDN's backends (:mod:`aegdn_core.onnx_backends`); () for none."""
     peers: bool = True
     weights: str | None = None
     seed: int = 0
@@ -142,6 +146,9 @@ class BenchmarkConfig:
                 raise ValueError(
                     f"unknown backend {backend}-{precision}: backends are {BACKENDS}, precisions {PRECISIONS}"
                 )
+        unknown = sorted(set(self.runtimes) - set(ONNX_KINDS))
+        if unknown:
+            raise ValueError(f"unknown runtimes {unknown}: choose from {ONNX_KINDS}")
         # The model configs check the input size and depth; fail here, before any work.
         ModelConfig(dense_layers=self.dense_layers, input_size=self.input_size)
         GGCNNConfig(input_size=self.input_size)
@@ -422,13 +429,16 @@ def _measure_network(
     config: BenchmarkConfig,
     device: torch.device,
     progress: tqdm,
+    runtimes: Sequence[str] = (),
+    notes: list[str] | None = None,
 ) -> tuple[NetworkResult, InferenceBackend, InferenceBackend]:
-    """The network's results, its eager fp32 backend and its best agreeing backend."""
+    """The network's results, its eager fp32 backend and its best agreeing backend (among ``runtimes`` too)."""
+    notes = notes if notes is not None else []
     pairs = list(dict.fromkeys([_REFERENCE, *config.backends]))
     channels, height, width = network.inputs[0].shape[1:]
     example_shape = (int(channels), int(height), int(width))
     postprocess = PostprocessConfig()
-    built: dict[str, ModelBackend] = {}
+    built: dict[str, ModelBackend | OnnxRuntimeBackend] = {}
     setups: dict[str, float] = {}
     peaks: dict[str, float] = {}
     added: dict[str, float] = {}
@@ -449,6 +459,23 @@ def _measure_network(
         added[requested] = max(0.0, peaks[requested] - before_mib)
         built[requested] = runner
         progress.update(1)
+    if runtimes:
+        progress.set_description(f"{network.name} onnxruntime")
+        started = time.perf_counter()
+        before_mib = _current_memory_mib(device)
+        try:
+            others = make_onnx_backends(
+                network.model, example_shape, network.inputs[:_CALIBRATION_SCENES * 4], runtimes, config.threads
+            )
+        except (ExportError, ImportError) as err:
+            notes.append(f"{network.name}: onnxruntime rows skipped: {err}")
+            others = {}
+        for name, runner in others.items():
+            setups[name] = (time.perf_counter() - started) / len(others)
+            agreements[name] = top1_agreement(reference, runner, network.inputs, postprocess)
+            peaks[name] = _peak_memory_mib(device)
+            added[name] = max(0.0, peaks[name] - before_mib)
+            built[name] = runner
     progress.set_description(f"{network.name} timing")
     example = network.inputs[0].to(device)
     times = _round_robin_ms(
@@ -596,7 +623,8 @@ def run_benchmark(config: BenchmarkConfig | None = None) -> BenchmarkResult:
         if not _reset_peak_memory(device):
             notes.append("the process's peak memory could not be reset: per-backend peaks are cumulative")
         aegdn_network, *peer_networks = networks
-        aegdn_summary, eager, best = _measure_network(aegdn_network, config, device, bar)
+        runtimes = config.runtimes if device.type == "cpu" else ()
+        aegdn_summary, eager, best = _measure_network(aegdn_network, config, device, bar, runtimes, notes)
         stages = _measure_stages(config, aegdn_network, scenes[0], eager, best, device, bar)
         del eager, best  # free the compiled graphs before the peers
         peer_summaries = [_measure_network(network, config, device, bar)[0] for network in peer_networks]

@@ -83,6 +83,7 @@ def _benchmark(args: argparse.Namespace) -> int:
             peer_scenes=args.peer_scenes,
             device=args.device,
             backends=parse_backend_list(args.backends),
+            runtimes=tuple(filter(None, args.runtimes.split(","))) if args.runtimes != "none" else (),
             peers=args.peers,
             weights=args.weights,
             seed=args.seed,
@@ -131,6 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     bench.add_argument(
         "--backends", default="all", help="comma list of <backend>-<precision> (e.g. fused-bf16), or 'all'"
+    )
+    bench.add_argument(
+        "--runtimes",
+        default="onnxruntime-fp32,onnxruntime-int8",
+        help="other runtimes timed beside AE-GDN's backends (comma list of onnxruntime-fp32, onnxruntime-int8), "
+        "or 'none'",
     )
     bench.add_argument("--peers", action=argparse.BooleanOptionalAction, default=True, help="GG-CNN, GR-ConvNet")
     bench.add_argument("--weights", default=None, help="AE-GDN checkpoint (default: the shipped one, if present)")

@@ -50,7 +50,9 @@ __all__ = [
     "ExportResult",
     "describe_export",
     "export_onnx",
+    "import_package",
     "onnx_runner",
+    "write_onnx",
 ]
 
 _LOG = logging.getLogger(__name__)
@@ -138,7 +140,7 @@ class ExportResult:
     agreement: Agreement
 
 
-def _import_package(name: str) -> ModuleType:
+def import_package(name: str) -> ModuleType:
     install = _INSTALL_HINT
     try:
         return importlib.import_module(name)
@@ -152,9 +154,9 @@ def _import_package(name: str) -> ModuleType:
 
 def _require_packages() -> tuple[ModuleType, ModuleType]:
     """``onnx`` and ``onnxruntime``; onnxscript is checked too because torch's dynamo exporter imports it."""
-    onnx = _import_package("onnx")
-    _import_package("onnxscript")
-    return onnx, _import_package("onnxruntime")
+    onnx = import_package("onnx")
+    import_package("onnxscript")
+    return onnx, import_package("onnxruntime")
 
 
 class _Network(NamedTuple):
@@ -253,7 +255,7 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())
 
 
-def _write_onnx(model: nn.Module, example: Tensor, path: Path, opset: int) -> None:
+def write_onnx(model: nn.Module, example: Tensor, path: Path, opset: int) -> None:
     batch = torch.export.Dim("batch", min=1)
     with _quiet_exporter() as captured:
         try:
@@ -382,7 +384,7 @@ def export_onnx(config: ExportConfig) -> ExportResult:
     example = torch.zeros(1, model_config.in_channels, size, size)
     partial = config.out.with_name(config.out.name + ".partial")
     try:
-        _write_onnx(model, example, partial, config.opset)
+        write_onnx(model, example, partial, config.opset)
         _add_metadata(onnx, partial, metadata)
         batch_error, agreement = _check(model, model_config, onnx_runner(onnxruntime, partial), config.check_scenes)
         failure = _failure(batch_error, agreement)

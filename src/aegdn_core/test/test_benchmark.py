@@ -53,8 +53,10 @@ def test_json_has_the_required_top_level_keys_and_a_consistent_ratio() -> None:
 def test_every_network_reports_every_backend_with_its_agreement() -> None:
     result = _tiny_result()
     assert [n.network for n in (result.aegdn, *result.peers)] == ["AE-GDN", "GG-CNN", "GR-ConvNet"]
+    onnx_rows = ["onnxruntime-fp32", "onnxruntime-int8"]
     for network in (result.aegdn, *result.peers):
-        assert [r.requested for r in network.results] == ["eager-fp32", "fused-fp32", "folded-bf16"]
+        others = onnx_rows if network is result.aegdn else []  # the other runtimes run AE-GDN only
+        assert [r.requested for r in network.results] == ["eager-fp32", "fused-fp32", "folded-bf16", *others]
         eager = network.results[0]
         assert eager.agreement.top1_fraction == 1.0
         assert eager.agreement.max_abs_error == (0.0, 0.0, 0.0, 0.0)
@@ -65,6 +67,29 @@ def test_every_network_reports_every_backend_with_its_agreement() -> None:
         assert network.best_backend in {r.backend for r in network.results if r.agreement.passed}
         assert all(r.p95_ms >= r.median_ms > 0 for r in network.results)
         assert all(r.peak_memory_mib > 0 and r.added_memory_mib >= 0 for r in network.results)
+
+
+def test_onnxruntime_fp32_agrees_exactly_and_int8_is_measured_against_the_same_rule() -> None:
+    rows = {r.requested: r for r in _tiny_result().aegdn.results}
+    assert rows["onnxruntime-fp32"].agreement.passed
+    assert max(rows["onnxruntime-fp32"].agreement.max_abs_error) < 1e-4
+    int8 = rows["onnxruntime-int8"].agreement
+    assert int8.scenes == TINY["scenes"]
+    assert max(int8.max_abs_error) > max(rows["onnxruntime-fp32"].agreement.max_abs_error)  # quantised for real
+
+
+def test_without_onnxruntime_the_benchmark_notes_the_skipped_rows(monkeypatch: pytest.MonkeyPatch) -> None:
+    from aegdn_core import onnx_backends
+    from aegdn_core.export import ExportDependencyError
+
+    def missing(name: str) -> object:
+        raise ExportDependencyError(f"needs the Python package {name}, which is not installed")
+
+    monkeypatch.setattr(onnx_backends, "import_package", missing)
+    with mock.patch("aegdn_core.benchmark.default_weights_path", return_value=Path("/nonexistent.safetensors")):
+        result = run_benchmark(BenchmarkConfig(backends=(), peers=False, **TINY))
+    assert [r.requested for r in result.aegdn.results] == ["eager-fp32"]
+    assert any("onnxruntime rows skipped" in note for note in result.notes)
 
 
 def test_random_weights_are_named_as_such_in_the_result() -> None:
