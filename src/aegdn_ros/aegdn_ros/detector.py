@@ -279,7 +279,8 @@ class DetectorNode(Node):
         self._diagnostics = PipelineDiagnostics(self.get_fully_qualified_name(), hardware_id=self.get_name())
         self._error_log = ThrottledErrorLog(config.error_log_period_s)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, OUTPUT_QUEUE_DEPTH)
-        self.create_timer(config.diagnostic_period_s, self._on_diagnostics_timer)
+        # On the steady clock: a simulator that dies stops /clock, and the node must still say so.
+        self.create_timer(config.diagnostic_period_s, self._on_diagnostics_timer, clock=self._steady_clock)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
 

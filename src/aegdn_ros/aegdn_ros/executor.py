@@ -9,6 +9,12 @@ outcome (optional), release, and go back to the observation pose. Multi-object m
 highest quality first, until no grasp is detected (the table is clear), ``max_picks`` is reached or
 ``max_consecutive_failures`` picks in a row failed.
 
+A peer that dies is not taken for an empty table or a slow arm: a grasps topic without a publisher ends
+the pick with "detector lost: ..." (a request ends there too, never as "table clear"), and a robot
+service whose server left the ROS graph ends its call with "service ... lost: ..." before the
+``service_timeout``. Each loss and each return is logged once; the node keeps serving, and the next
+pick works once the peer is back.
+
 The node knows nothing of the simulator: it talks to the arm only through ``aegdn_interfaces``
 services (``MoveHand``, ``SetGripper`` and, optionally, ``GetGraspOutcome``), so a real arm's driver
 can serve them. Picks run in the service callback that asked for them (reentrant group, one pick at a
@@ -36,6 +42,7 @@ from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.action.server import ServerGoalHandle
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.client import Client
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Header
@@ -88,6 +95,13 @@ SIM_OBSERVATION_POSE = (0.435, 0.0, 0.54, 1.0, 0.0, 0.0, 0.0)
 EXECUTOR_THREADS = 6
 WAIT_SLICE_S = 0.1
 """Blocking waits look this often whether the node is shutting down."""
+PEER_LOSS_GRACE_S = 2.0
+"""A peer (the detector's publisher, a robot service) absent this long in a row is lost; a shorter gap is
+discovery lag, as when this node has just started and not yet discovered the others."""
+PEER_WATCH_PERIOD_S = 1.0
+"""How often the peers are looked at while no pick runs, so a loss is logged even when the node is idle."""
+DETECTOR_LOST = "detector lost"
+"""How the message of a pick that found no publisher of grasps begins."""
 _NS_PER_S = 1_000_000_000
 _POSE_LENGTH = 7
 _QUEUE_DEPTH = 10
@@ -237,6 +251,56 @@ _NO_PROGRESS = _PickProgress(report=lambda index, attempt: None, should_stop=lam
 """The services': nobody follows, nothing stops a pick but a failure or shutdown."""
 
 
+class _PeerWatch:
+    """Whether one peer the executor needs is in the ROS graph; logs once when it goes and once when it is back.
+
+    Thread-safe: the idle watch timer and a running pick both ask it. Losses are logged only for a peer
+    seen before, so a node started ahead of its peers stays quiet until they appear.
+    """
+
+    def __init__(self, description: str, present: Callable[[], bool], node: Node) -> None:
+        self.description = description
+        self._present = present
+        self._node = node
+        self._lock = threading.Lock()
+        self._absent_since_s: float | None = None
+        self._seen = False
+        self._lost = False
+
+    def lost(self) -> bool:
+        """Look now: True once the peer has been absent for ``PEER_LOSS_GRACE_S`` in a row."""
+        present = self._present()
+        now_s = time.monotonic()
+        with self._lock:
+            if present:
+                self._absent_since_s = None
+                if self._lost and self._seen:
+                    self._node.get_logger().info(f"{self.description} is back")
+                self._seen, self._lost = True, False
+                return False
+            if self._absent_since_s is None:
+                self._absent_since_s = now_s
+            if now_s - self._absent_since_s < PEER_LOSS_GRACE_S:
+                return False
+            if not self._lost and self._seen:
+                self._node.get_logger().error(
+                    f"{self.description} lost (gone from the ROS graph); picks fail until it is back"
+                )
+            self._lost = True
+            return True
+
+
+@dataclass(frozen=True)
+class _Observation:
+    """What the wait for grasps from a fresh image found."""
+
+    grasps: GraspArray | None
+    """The fresh grasps; None when none came in time or the detector is lost."""
+    detector_lost: bool = False
+    heard: bool = False
+    """Whether any grasps, fresh or not, arrived during the wait."""
+
+
 class _StopRequestedError(Exception):
     """Internal: the caller asked the request to stop (at a stage boundary or during the wait for grasps)."""
 
@@ -250,6 +314,8 @@ class _PickRun:
     retrace_hand: NDArray[np.float64] | None = None
     """The pre-grasp hand pose once the descent began: a stopped pick goes back up to it in a straight line."""
     stopped: bool = False
+    saw_no_grasp: bool = False
+    """The detector answered a fresh image with no grasp at all: only this reads as a clear table."""
 
 
 @dataclass(frozen=True)
@@ -307,6 +373,28 @@ class GraspExecutorNode(Node):
         )
         inputs = MutuallyExclusiveCallbackGroup()
         self.create_subscription(GraspArray, config.grasps_topic, self._on_grasps, _QUEUE_DEPTH, callback_group=inputs)
+        self._grasps_received = 0
+        self._grasps_topic_name = self.resolve_topic_name(config.grasps_topic)
+        self._detector_watch = _PeerWatch(
+            f"the detector (publisher on {self._grasps_topic_name})",
+            lambda: self.count_publishers(self._grasps_topic_name) > 0,
+            self,
+        )
+        clients = [self._move_client, self._gripper_client, self._outcome_client]
+        self._service_watches = {
+            client.srv_name: _PeerWatch(
+                f"service {self.resolve_service_name(client.srv_name)}", client.service_is_ready, self
+            )
+            for client in clients
+            if client is not None
+        }
+        # On the steady clock: with use_sim_time a dead simulator stops /clock, and ROS-time timers with it.
+        self.create_timer(
+            PEER_WATCH_PERIOD_S,
+            self._on_watch_peers,
+            callback_group=MutuallyExclusiveCallbackGroup(),
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
         self._result_pub = self.create_publisher(GraspOutcome, RESULT_TOPIC, _QUEUE_DEPTH)
         self._attempts_pub = self.create_publisher(PickAttempt, ATTEMPTS_TOPIC, _QUEUE_DEPTH)
         commands = ReentrantCallbackGroup()
@@ -357,26 +445,36 @@ class GraspExecutorNode(Node):
     def _on_grasps(self, msg: GraspArray) -> None:
         with self._grasps_ready:
             self._latest = msg
+            self._grasps_received += 1
             self._grasps_ready.notify_all()
+
+    def _on_watch_peers(self) -> None:
+        for watch in (self._detector_watch, *self._service_watches.values()):
+            watch.lost()
 
     def _newest_stamp_ns(self) -> int:
         with self._grasps_ready:
             return -1 if self._latest is None else time_to_ns(self._latest.header.stamp)
 
-    def _wait_for_grasps(self, after_ns: int, timeout_s: float, should_stop: Callable[[], bool]) -> GraspArray | None:
+    def _wait_for_grasps(self, after_ns: int, timeout_s: float, should_stop: Callable[[], bool]) -> _Observation:
         def fresh() -> bool:
             return self._latest is not None and time_to_ns(self._latest.header.stamp) >= after_ns
 
         deadline = time.monotonic() + timeout_s
         with self._grasps_ready:
+            received_before = self._grasps_received
             while not fresh():
                 remaining_s = deadline - time.monotonic()
+                if self._detector_watch.lost():
+                    return _Observation(None, detector_lost=True)
                 if remaining_s <= 0.0 or not self.context.ok():
-                    return None
+                    # Out of time: no publisher now reads as lost even within the grace of a fresh absence.
+                    gone = self.count_publishers(self._grasps_topic_name) == 0
+                    return _Observation(None, detector_lost=gone, heard=self._grasps_received > received_before)
                 if should_stop():
                     raise _StopRequestedError()
                 self._grasps_ready.wait(min(WAIT_SLICE_S, remaining_s))
-            return self._latest
+            return _Observation(self._latest, heard=True)
 
     # --- commands (reentrant group, one at a time) ------------------------------------------------
 
@@ -487,8 +585,7 @@ class GraspExecutorNode(Node):
                 stopped, reason = True, attempt.message
                 break
             if not attempt.executed:
-                clear = attempt.stage == "detect" and attempt.candidates == 0
-                reason = "table clear: no grasp detected" if clear else f"stopped: {attempt.message}"
+                reason = "table clear: no grasp detected" if run.saw_no_grasp else f"stopped: {attempt.message}"
                 break
             failed = attempt.stage != "done" or (attempt.outcome_available and not attempt.outcome.success)
             failures_in_a_row = failures_in_a_row + 1 if failed else 0
@@ -581,13 +678,14 @@ class GraspExecutorNode(Node):
         # Without a robot clock, the first image newer than any seen before the move is fresh.
         after_ns = arrived_ns + round(config.settle_time_s * _NS_PER_S) if arrived_ns > 0 else seen_before_ns + 1
         self._enter(attempt, "detect", run)
-        grasps = self._wait_for_grasps(after_ns, config.observation_timeout_s, run.progress.should_stop)
+        observation = self._wait_for_grasps(after_ns, config.observation_timeout_s, run.progress.should_stop)
+        grasps = observation.grasps
         if grasps is None:
-            waited_s = config.observation_timeout_s
-            attempt.message = f"no grasps from an image newer than the observation within {waited_s} s"
+            attempt.message = self._no_grasps_message(observation, config.observation_timeout_s)
             return
         attempt.header, attempt.candidates = grasps.header, len(grasps.grasps)
         if not grasps.grasps:
+            run.saw_no_grasp = True
             attempt.message = "no grasp detected"
             return
         self._enter(attempt, "check", run)
@@ -606,6 +704,14 @@ class GraspExecutorNode(Node):
             return
         attempt.grasp = grasps.grasps[index]
         self._execute_plan(plan_pick(targets[index], config.pick, config.T_base_observation), attempt, config, run)
+
+    def _no_grasps_message(self, observation: _Observation, waited_s: float) -> str:
+        topic = self._grasps_topic_name
+        if observation.detector_lost:
+            return f"{DETECTOR_LOST}: no publisher on {topic}"
+        if not observation.heard:
+            return f"no grasps on {topic} within {waited_s} s: the detector published nothing (no images, or stalled)"
+        return f"no grasps from an image newer than the observation within {waited_s} s"
 
     def _execute_plan(self, plan: PickPlan, attempt: PickAttempt, config: ExecutorConfig, run: _PickRun) -> None:
         x, y, z = plan.T_base_grasp[:3, 3]
@@ -691,11 +797,19 @@ class GraspExecutorNode(Node):
         future = client.call_async(request)
         future.add_done_callback(lambda _: done.set())
         deadline = time.monotonic() + timeout_s
-        # Waits in slices, so a shutdown (Ctrl-C) ends a pick at once instead of after the timeout.
+        watch = self._service_watches[client.srv_name]
+        # Waits in slices, so a shutdown (Ctrl-C) ends a pick at once instead of after the timeout, and a
+        # server that died (its node killed) ends the call once the graph has dropped it.
         while not done.wait(WAIT_SLICE_S):
-            if not self.context.ok() or time.monotonic() > deadline:
+            lost = watch.lost()
+            if lost or not self.context.ok() or time.monotonic() > deadline:
                 client.remove_pending_request(future)
-                reason = "the node is shutting down" if not self.context.ok() else f"no answer within {timeout_s:.0f} s"
+                if lost:
+                    reason = "lost: its server left the ROS graph without answering (is the robot's node running?)"
+                elif not self.context.ok():
+                    reason = "the node is shutting down"
+                else:
+                    reason = f"no answer within {timeout_s:.0f} s"
                 raise _StageError(stage, f"service {name}: {reason}")
         response = future.result()
         if response is None:

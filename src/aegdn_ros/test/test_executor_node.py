@@ -107,11 +107,14 @@ class FakeArm(Node):
             self.move_held.clear()
             self.move_released.clear()
 
-    def _stream(self) -> None:
+    def grasp_message(self) -> GraspArray:
+        """The scripted grasps as a detector would publish them now."""
         with self.lock:
             stamp_ns = self.clock_ns - (STALE_NS if self.stale else 0)
-            msg = GraspArray(header=Header(stamp=ns_to_time(stamp_ns), frame_id="base_link"), grasps=list(self.grasps))
-        self.grasps_pub.publish(msg)
+            return GraspArray(header=Header(stamp=ns_to_time(stamp_ns), frame_id="base_link"), grasps=list(self.grasps))
+
+    def _stream(self) -> None:
+        self.grasps_pub.publish(self.grasp_message())
 
     def _on_move(self, request: MoveHand.Request, response: MoveHand.Response) -> MoveHand.Response:
         with self.lock:
@@ -515,3 +518,51 @@ def test_a_second_pick_goal_while_one_runs_is_rejected(harness: Harness) -> None
     outcome = harness.wait(first.get_result_async(), "the result")
     assert outcome.status == GoalStatus.STATUS_SUCCEEDED, outcome.result.message
     wait_for_log(harness, "pick goal rejected: a pick is running (one at a time)")
+
+
+def test_without_a_detector_the_pick_ends_detector_lost_not_table_clear_and_works_once_one_is_back(
+    harness: Harness, tmp_path: Path
+) -> None:
+    harness.arm.reset([top_down_grasp(0.04)])
+    log_path = tmp_path / "executor_without_detector.log"
+    command = [
+        "ros2", "run", "aegdn_ros", "executor", "--ros-args", "-r", "__node:=executor_without_detector",
+        "-p", "grasps_topic:=late_grasps", "-p", "mode:=multi", "-p", "observation_timeout:=20.0",
+        "-p", "service_timeout:=30.0",
+    ]  # fmt: skip
+    env = {**os.environ, "RCUTILS_LOGGING_BUFFERED_STREAM": "0", "RCUTILS_COLORIZED_OUTPUT": "0"}
+    with log_path.open("w") as log:
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    detector, stream = None, None
+    try:
+        alone = harness.call(PickObjects, "/executor_without_detector/pick", PickObjects.Request(max_picks=3))
+        (attempt,) = alone.attempts
+        assert (attempt.stage, attempt.executed) == ("detect", False)
+        assert attempt.message == "detector lost: no publisher on /late_grasps"
+        assert "table clear" not in alone.message
+        assert "stopped: detector lost" in alone.message
+        # The detector comes (back): a publisher on the topic, streaming as the fake arm's does.
+        detector = harness.client.create_publisher(GraspArray, "late_grasps", 10)
+        stream = harness.client.create_timer(0.05, lambda: detector.publish(harness.arm.grasp_message()))
+        harness.arm.reset([top_down_grasp(0.04)], clear_on_success=True)
+        served = harness.call(PickObjects, "/executor_without_detector/pick", PickObjects.Request(max_picks=3))
+        assert [a.executed for a in served.attempts] == [True, False], served.message
+        assert "table clear" in served.message
+        # Gone again after it was seen: logged once, however many picks and watch ticks find it missing.
+        harness.client.destroy_timer(stream)
+        harness.client.destroy_publisher(detector)
+        detector, stream = None, None
+        lost_line = "the detector (publisher on /late_grasps) lost"
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while lost_line not in log_path.read_text():
+            assert time.monotonic() < deadline, log_path.read_text()
+            time.sleep(0.1)
+        again = harness.call(PickObjects, "/executor_without_detector/pick", PickObjects.Request(max_picks=3))
+        assert [a.message for a in again.attempts] == ["detector lost: no publisher on /late_grasps"]
+    finally:
+        if stream is not None:
+            harness.client.destroy_timer(stream)
+        if detector is not None:
+            harness.client.destroy_publisher(detector)
+        stop_process(process)
+    assert log_path.read_text().count(lost_line) == 1, log_path.read_text()

@@ -7,8 +7,9 @@ For each predictor it starts ``bridge``, ``detector`` (``model:=<predictor>``) a
 processes, as ``trials`` does (a ROS domain of their own, loopback-only discovery), and plays every round
 of every chosen scenario with the same seeds, so all predictors meet the same scenes. The counting rules
 are :mod:`grasp_sim_bridge.benchmark_metrics`'s. Exit status: 0 when every round ran, 1 when a node died
-or a round could not run (the partial table is printed), 2 for unusable options or a missing objects
-folder or weights file, 130 on Ctrl-C (the partial table is printed too).
+or a round could not run (the partial table is printed, with the round a dead node cut short counted as
+an error and each failed round's reason listed), 2 for unusable options or a missing objects folder or
+weights file, 130 on Ctrl-C (the partial table is printed too).
 """
 
 from __future__ import annotations
@@ -70,6 +71,8 @@ from grasp_sim_bridge.trials import (
     raise_interrupt,
     run_log_dir,
     set_stop_handler,
+    unfinished_on_node_loss,
+    write_failures,
     write_line,
 )
 from grasp_sim_bridge.ycb import YCB_BENCHMARK_OBJECTS, default_ycb_dir, load_ycb_objects
@@ -264,12 +267,27 @@ class BenchmarkRunner(TrialRunner):
         return None
 
     def play(self, planned: PlannedRound, predictor: str, sheet: list[SheetEntry]) -> RoundRecord:
-        """Reset the planned scene and pick in it until the scenario's rule ends the round."""
+        """Reset the planned scene and pick in it until the scenario's rule ends the round.
+
+        A node dying meanwhile raises :class:`NodeProcessError` with this round, failed, as ``unfinished``.
+        """
+        record = RoundRecord(planned.scenario, predictor, planned.index, planned.seed, planned.objects, (), (), (),
+                             end="not reset")  # fmt: skip
+        attempts_so_far: list[PickRecord] = []
+
+        def cut_short(reason: str) -> RoundRecord:
+            return dataclasses.replace(record, attempts=tuple(attempts_so_far), end=reason, error=reason)
+
+        with unfinished_on_node_loss(cut_short):
+            return self._play(planned, predictor, sheet, record, attempts_so_far)
+
+    def _play(
+        self, planned: PlannedRound, predictor: str, sheet: list[SheetEntry], record: RoundRecord,
+        attempts_so_far: list[PickRecord],
+    ) -> RoundRecord:  # fmt: skip
         options = self._benchmark
         request = ResetScene.Request(seed=planned.seed, scenario=planned.scenario, objects=list(planned.objects))
         reset = self._answer(self._reset, request, RESET_TIMEOUT_S)
-        record = RoundRecord(planned.scenario, predictor, planned.index, planned.seed, planned.objects, (), (), (),
-                             end="not reset")  # fmt: skip
         if not reset.success:
             _LOG.warning("%s round %d (seed %d): %s", planned.scenario, planned.index, planned.seed, reset.message)
             return dataclasses.replace(record, error=f"scene not reset: {reset.message}")
@@ -282,11 +300,12 @@ class BenchmarkRunner(TrialRunner):
 
         def pick_once() -> PickRecord:
             nonlocal view_wanted
-            record, attempt = self.pick_once()
+            pick, attempt = self.pick_once()
+            attempts_so_far.append(pick)
             if view_wanted and attempt is not None:
                 view_wanted = False
                 self._note_first_view(planned, predictor, attempt, sheet)
-            return record
+            return pick
 
         played = pick_until_done(pick_once, self.objects_left, self.reports_a_grasp, rules)
         final = self.scene_objects()
@@ -412,6 +431,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     set_stop_handler(raise_interrupt)
     started = time.monotonic()
     status = EXIT_OK
+    stopped_by = ""
     progress = _Progress()
     bar = tqdm(total=len(plans) * len(options.predictors), unit="scene", file=sys.stderr, disable=not options.progress)
     try:
@@ -420,7 +440,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 _run_predictor(options, predictor, env, domain_id, log_dir, progress, bar)
     except NodeProcessError as err:
         _LOG.error("%s", err)
-        status = EXIT_FAILED
+        status, stopped_by = EXIT_FAILED, err.reason
+        if err.unfinished is not None:
+            progress.rounds.append(err.unfinished)
     except KeyboardInterrupt:
         status = EXIT_INTERRUPTED
         _LOG.warning("interrupted: every node was stopped; the table holds the rounds played so far")
@@ -431,10 +453,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = _results(options, progress.rounds)
     wall_s = time.monotonic() - started
     write_line(format_results(results))
+    failed_rounds = [r for r in progress.rounds if r.error]
+    write_failures(
+        [(f"{r.predictor} {r.scenario} round {r.index} (seed {r.seed})", r.error) for r in failed_rounds], stopped_by
+    )
     write_line(f"{len(progress.rounds)} scene(s) in {wall_s / 60:.1f} min; node output in {log_dir}")
     if options.out:
         written = write_outputs(Path(options.out), results, progress.rounds, progress.sheet)
         write_line("wrote " + ", ".join(str(p) for p in written))
     if options.json:
-        write_line(json.dumps(results_json(results, options.seed, wall_s=wall_s, completed=status == EXIT_OK)))
+        write_line(json.dumps(results_json(results, options.seed, wall_s=wall_s, completed=status == EXIT_OK,
+                                        stopped_by=stopped_by)))
     return status

@@ -30,6 +30,7 @@ __all__ = [
     "TrialRecord",
     "TrialSummary",
     "counted_attempts",
+    "format_failures",
     "format_report",
     "summarize",
     "summary_json",
@@ -199,6 +200,11 @@ def format_report(summary: TrialSummary) -> str:
             f"{summary.cleared_tables} cleared table(s)"
         )
     return "\n".join(lines)
+
+
+def format_failures(failures: Sequence[tuple[str, str]]) -> str:
+    """One line per trial or round that failed, ``(what, why)``: the reasons the table counts as errors."""
+    return "\n".join(f"failed: {what}: {why}" for what, why in failures)
 
 
 def summary_json(summary: TrialSummary, **extra: Any) -> dict[str, Any]:

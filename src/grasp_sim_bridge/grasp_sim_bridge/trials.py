@@ -9,6 +9,10 @@ clutter), ask the executor to pick (``~/pick``), record what it reports. Prints 
 the success rate (``--json``: the last line is one JSON object). Ctrl-C, SIGTERM or any failure stops
 every child (SIGINT, then SIGTERM, then SIGKILL) and runs ``fastdds shm clean``; children also get
 SIGTERM should this process die first. Each child's output goes to a log file named in the report.
+
+A node that dies during the run ends it: the trial it cut short is recorded as failed with the reason
+(which node, its exit status or signal), its last log lines go to stderr, the table of the trials so far
+is printed with that failure, and the exit status is 1.
 """
 
 from __future__ import annotations
@@ -26,7 +30,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -47,7 +52,16 @@ from aegdn_interfaces.srv import Detect, GetSceneObjects, PickObjects, ResetScen
 from aegdn_ros.detector_params import PoseSource
 from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
 from grasp_sim_bridge.pick_rounds import DEFAULT_MAX_CONSECUTIVE_FAILURES, END_CLEARED, RoundRules, pick_until_done
-from grasp_sim_bridge.report import SCENES, PickRecord, Scene, TrialRecord, format_report, summarize, summary_json
+from grasp_sim_bridge.report import (
+    SCENES,
+    PickRecord,
+    Scene,
+    TrialRecord,
+    format_failures,
+    format_report,
+    summarize,
+    summary_json,
+)
 from grasp_sim_bridge.stop_signals import Interrupted, raise_interrupt, set_stop_handler
 
 __all__ = [
@@ -58,6 +72,8 @@ __all__ = [
     "TrialOptions",
     "TrialRunner",
     "child_env",
+    "clean_shared_memory",
+    "describe_exit",
     "discovery_is_loopback",
     "main",
     "node_commands",
@@ -66,6 +82,8 @@ __all__ = [
     "raise_interrupt",
     "run_log_dir",
     "set_stop_handler",
+    "unfinished_on_node_loss",
+    "write_failures",
     "write_line",
 ]
 
@@ -98,7 +116,29 @@ _PR_SET_PDEATHSIG = 1
 
 
 class NodeProcessError(RuntimeError):
-    """A node could not be started, did not come up, or exited during the run; the message names it and why."""
+    """A node could not be started, did not come up, or exited during the run; the message names it and why.
+
+    ``reason`` is the message's first line (which node, how it ended), without the node's log lines;
+    ``unfinished`` the record of the trial or round it cut short, once :func:`unfinished_on_node_loss`
+    has attached it.
+    """
+
+    def __init__(self, message: str, reason: str = "") -> None:
+        super().__init__(message)
+        self.reason = reason or (message.splitlines()[0] if message else "")
+        self.unfinished: Any = None
+
+
+@contextmanager
+def unfinished_on_node_loss(unfinished: Callable[[str], Any]) -> Iterator[None]:
+    """Around one trial or round: a :class:`NodeProcessError` raised inside leaves with ``unfinished(reason)``
+    attached, the failed record that the partial table shows."""
+    try:
+        yield
+    except NodeProcessError as err:
+        if err.unfinished is None:
+            err.unfinished = unfinished(err.reason)
+        raise
 
 
 DEFAULT_MIN_QUALITY = 0.05
@@ -241,15 +281,29 @@ def node_commands(options: TrialOptions) -> dict[str, list[str]]:
     }
 
 
+_LIBC = ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
+"""Loaded here, not in the child: a dlopen between fork and exec can deadlock when the parent has threads."""
+
+
 def _die_with_parent() -> None:
     """In the child before exec: SIGTERM when the trial runner dies, so no node outlives it."""
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def describe_exit(status: int) -> str:
+    """How a child ended, from its ``Popen.returncode``: ``exited with status 3``, ``was killed by SIGKILL``."""
+    if status >= 0:
+        return f"exited with status {status}"
+    try:
+        return f"was killed by {signal.Signals(-status).name}"
+    except ValueError:
+        return f"was killed by signal {-status}"
 
 
 @dataclass
 class _Child:
     name: str
+    command: list[str]
     process: subprocess.Popen[bytes]
     log_path: Path
     log: IO[bytes]
@@ -271,28 +325,53 @@ class ChildProcesses:
     ) -> None:
         self.stop()
 
-    def start(self, name: str, command: list[str]) -> None:
-        """Start ``command`` with its output in ``<log_dir>/<name>.log``."""
+    def start(self, name: str, command: list[str], append: bool = False) -> None:
+        """Start ``command`` with its output in ``<log_dir>/<name>.log`` (``append``: after what is there)."""
         log_path = self.log_dir / f"{name}.log"
-        log = log_path.open("wb")
+        log = log_path.open("ab" if append else "wb")
         preexec = _die_with_parent if sys.platform.startswith("linux") else None
         try:
-            # preexec_fn is safe here: children start before this process starts any thread.
+            # preexec_fn makes one prctl call through the libc loaded above: safe even once threads run
+            # (restart() happens while the run spins).
             process = subprocess.Popen(
                 command, stdout=log, stderr=subprocess.STDOUT, env=self.env, preexec_fn=preexec
             )
         except OSError as err:
             log.close()
             raise NodeProcessError(f"cannot start {name} ({' '.join(command)}): {err}") from err
-        self.children.append(_Child(name, process, log_path, log))
+        self.children.append(_Child(name, command, process, log_path, log))
         _LOG.info("started %s (pid %d), output in %s", name, process.pid, log_path)
+
+    def pid(self, name: str) -> int:
+        """The process id of the child ``name``."""
+        return self._child(name).process.pid
+
+    def restart(self, name: str) -> None:
+        """Start the child ``name`` again with its command, after it exited; its log goes on in the same file.
+
+        The shared memory the dead process left is cleaned first.
+        """
+        child = self._child(name)
+        if child.process.poll() is None:
+            raise NodeProcessError(f"{name} (pid {child.process.pid}) is still running; not restarted")
+        child.log.close()
+        self.children.remove(child)
+        clean_shared_memory(self.env)
+        self.start(name, child.command, append=True)
+
+    def _child(self, name: str) -> _Child:
+        for child in self.children:
+            if child.name == name:
+                return child
+        raise KeyError(f"no child named {name!r}")
 
     def check(self) -> None:
         """Raise :class:`NodeProcessError` naming the first child that has exited, with its last lines."""
         for child in self.children:
             status = child.process.poll()
             if status is not None:
-                raise NodeProcessError(f"{child.name} exited with status {status}:\n{self.tail(child.name)}")
+                reason = f"{child.name} {describe_exit(status)}"
+                raise NodeProcessError(f"{reason}:\n{self.tail(child.name)}", reason)
 
     def tail(self, name: str, lines: int = LOG_TAIL_LINES) -> str:
         """The last lines a child wrote."""
@@ -422,38 +501,56 @@ class TrialRunner(Node):
         return pick_record(response.attempts[0]), response.attempts[0]
 
     def run_trial(self, index: int) -> TrialRecord:
-        """Reset the scene of trial ``index`` and let the executor pick in it."""
+        """Reset the scene of trial ``index`` and let the executor pick in it.
+
+        A node dying meanwhile raises :class:`NodeProcessError` with this trial, failed, as ``unfinished``.
+        """
         options = self._options
         seed = options.seed + index
         started = time.monotonic()
-        request = ResetScene.Request(seed=seed, object_count=options.objects_per_scene, split=options.split)
-        reset = self._call(self._reset, request, RESET_TIMEOUT_S)
+        objects: tuple[str, ...] = ()
+        picks_so_far: list[PickRecord] = []
 
-        def failed(objects: tuple[str, ...], error: str) -> TrialRecord:
+        def failed(error: str) -> TrialRecord:
             _LOG.warning("trial %d (seed %d): %s", index, seed, error)
-            return TrialRecord(index, seed, options.scene, objects, (), time.monotonic() - started, error)
+            elapsed_s = time.monotonic() - started
+            return TrialRecord(index, seed, options.scene, objects, tuple(picks_so_far), elapsed_s, error)
 
-        if reset is None or not reset.success:
-            return failed((), f"scene not reset: {'no answer' if reset is None else reset.message}")
-        objects = tuple(str(name) for name in reset.object_names)
-        if options.scene == "single":
-            pick_request = PickObjects.Request(max_picks=1)
-            response = self._call(self._pick, pick_request, options.trial_timeout_s)
-            if response is None:
-                return failed(objects, f"the executor did not answer within {options.trial_timeout_s:.0f} s")
-            picks = tuple(pick_record(attempt) for attempt in response.attempts)
-            if not picks:
-                return failed(objects, f"the executor reported no attempt: {response.message}")
-            _LOG.info("trial %d (seed %d, %s): %s", index, seed, ", ".join(objects), response.message)
-            return TrialRecord(index, seed, options.scene, objects, picks, time.monotonic() - started)
-        rules = RoundRules(options.picks_per_scene, options.max_consecutive_failures)
-        played = pick_until_done(lambda: self.pick_once()[0], self.objects_left, self.reports_a_grasp, rules)
-        held = sum(pick.success for pick in played.picks)
-        _LOG.info("trial %d (seed %d, %s): %d held of %d picks, %s%s", index, seed, ", ".join(objects), held,
-                  len(played.picks), played.end, "; a grasp reported on the cleared table" if played.false_empty_grasp
-                  else "")  # fmt: skip
-        return TrialRecord(index, seed, options.scene, objects, played.picks, time.monotonic() - started,
-                           false_empty_grasp=played.false_empty_grasp, cleared=played.end == END_CLEARED)  # fmt: skip
+        with unfinished_on_node_loss(failed):
+            request = ResetScene.Request(seed=seed, object_count=options.objects_per_scene, split=options.split)
+            reset = self._call(self._reset, request, RESET_TIMEOUT_S)
+            if reset is None or not reset.success:
+                return failed(f"scene not reset: {'no answer' if reset is None else reset.message}")
+            objects = tuple(str(name) for name in reset.object_names)
+            if options.scene == "single":
+                return self._single_pick(index, seed, objects, started, failed)
+
+            def pick_and_keep() -> PickRecord:
+                picks_so_far.append(self.pick_once()[0])
+                return picks_so_far[-1]
+
+            rules = RoundRules(options.picks_per_scene, options.max_consecutive_failures)
+            played = pick_until_done(pick_and_keep, self.objects_left, self.reports_a_grasp, rules)
+            held = sum(pick.success for pick in played.picks)
+            _LOG.info("trial %d (seed %d, %s): %d held of %d picks, %s%s", index, seed, ", ".join(objects), held,
+                      len(played.picks), played.end,
+                      "; a grasp reported on the cleared table" if played.false_empty_grasp else "")  # fmt: skip
+            cleared = played.end == END_CLEARED
+            return TrialRecord(index, seed, options.scene, objects, played.picks, time.monotonic() - started,
+                               false_empty_grasp=played.false_empty_grasp, cleared=cleared)  # fmt: skip
+
+    def _single_pick(
+        self, index: int, seed: int, objects: tuple[str, ...], started: float, failed: Callable[[str], TrialRecord]
+    ) -> TrialRecord:
+        options = self._options
+        response = self._call(self._pick, PickObjects.Request(max_picks=1), options.trial_timeout_s)
+        if response is None:
+            return failed(f"the executor did not answer within {options.trial_timeout_s:.0f} s")
+        picks = tuple(pick_record(attempt) for attempt in response.attempts)
+        if not picks:
+            return failed(f"the executor reported no attempt: {response.message}")
+        _LOG.info("trial %d (seed %d, %s): %s", index, seed, ", ".join(objects), response.message)
+        return TrialRecord(index, seed, options.scene, objects, picks, time.monotonic() - started)
 
 
 def discovery_is_loopback() -> bool:
@@ -486,6 +583,14 @@ def write_line(line: str) -> None:
     """One line of the report on stdout, flushed (a pipe reads it at once)."""
     sys.stdout.write(line + "\n")
     sys.stdout.flush()
+
+
+def write_failures(failures: Sequence[tuple[str, str]], stopped_by: str) -> None:
+    """After the table: each failed trial or round ``(what, why)``, and what stopped the run, if anything did."""
+    if failures:
+        write_line(format_failures(failures))
+    if stopped_by:
+        write_line(f"run stopped: {stopped_by}")
 
 
 @dataclass
@@ -543,11 +648,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     signalled = False
     progress = _Progress()
     children = ChildProcesses(env, log_dir)
+    stopped_by = ""
     try:
         _run(options, children, domain_id, progress)
     except NodeProcessError as err:
         _LOG.error("%s", err)
-        status = EXIT_FAILED
+        status, stopped_by = EXIT_FAILED, err.reason
+        if err.unfinished is not None:
+            progress.trials.append(err.unfinished)
     except KeyboardInterrupt as err:
         status = EXIT_INTERRUPTED
         signalled = getattr(err, "signum", signal.SIGINT) == signal.SIGINT
@@ -558,6 +666,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             _LOG.warning("interrupted: every node was stopped")
     summary = summarize(progress.trials, options.scene)
     write_line(format_report(summary))
+    write_failures([(f"trial {t.index} (seed {t.seed})", t.error) for t in progress.trials if t.error], stopped_by)
     write_line(f"nodes up in {progress.startup_s:.1f} s; node output in {log_dir}")
     if options.json:
         extra = {
@@ -567,6 +676,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "startup_s": progress.startup_s,
             "wall_s": time.monotonic() - wall_started,
             "completed": status == EXIT_OK,
+            "stopped_by": stopped_by,
         }
         write_line(json.dumps(summary_json(summary, **extra)))
     return status
