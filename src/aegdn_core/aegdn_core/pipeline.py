@@ -81,11 +81,12 @@ InputScale = Literal["metric", "crop"]
 learnt (:func:`~aegdn_core.preprocess.metric_crop_side_px`), ``crop`` the pixel crop they were trained on."""
 INPUT_SCALES: tuple[str, ...] = get_args(InputScale)
 
-_SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "aegdn_rgbd_synthetic.safetensors"
+_SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "aegdn_rgbd_onepass.safetensors"
 
 
 def default_weights_path() -> Path:
-    """The weights we train and ship with the package."""
+    """The weights we train and ship with the package: one pass distilled from the four-copy average of the first
+    shipped weights (``weights/aegdn_rgbd_synthetic.safetensors``, kept as the teacher; ``weights/README.md``)."""
     return _SHIPPED_WEIGHTS
 
 

@@ -27,9 +27,11 @@ __all__ = ["DEFAULT_SYMMETRY", "SYMMETRY_SETS", "Symmetry", "SymmetrySet", "symm
 
 SymmetrySet = Literal["none", "rotations", "dihedral"]
 SYMMETRY_SETS: tuple[str, ...] = get_args(SymmetrySet)
-DEFAULT_SYMMETRY: SymmetrySet = "rotations"
-"""What detection uses unless told otherwise: on the shipped weights' validation views the arm held
-183 of 200 top-1 grasps with it, against 170 without and 180 with the mirrors as well (``physics_eval``)."""
+DEFAULT_SYMMETRY: SymmetrySet = "none"
+"""What detection uses unless told otherwise. The shipped weights are trained to give the four-copy average in
+one pass (``docs/one_pass_distillation``): with the arm on 200 held-out scenes they held 157 in one pass, where
+their teacher held 146 with the four copies and 140 without, and on the YCB benchmark's isolated objects 64 of 107
+against the teacher's 66 of 102 with four copies; one pass is a quarter of the work a frame set."""
 
 
 class Symmetry(NamedTuple):

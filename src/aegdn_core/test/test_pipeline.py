@@ -239,13 +239,18 @@ def test_the_shipped_weights_crop_the_simulated_camera_as_they_were_trained() ->
     # The simulator's camera: 58 degrees over 480 rows, 0.5 m above the table (grasp_sim_bridge.config).
     sim_fx_px = 240.0 / math.tan(math.radians(29.0))
     detector = GraspDetector.from_checkpoint(None, DetectorConfig(symmetry="none"))
-    assert detector.input_metres_per_px == pytest.approx(360 / 180 * 0.5 / sim_fx_px, rel=1e-6)
+    # Measured on its training views (360 px crops of scenes whose median depth is a little under 0.5 m).
+    assert detector.input_metres_per_px == pytest.approx(360 / 180 * 0.5 / sim_fx_px, rel=0.05)
     camera = CameraIntrinsics(sim_fx_px, sim_fx_px, 319.5, 239.5, 640, 480)
     table = np.full((480, 640), 0.5, np.float32)
     table[200:260, 300:340] = 0.45  # an object on it
     crop = detector.crop_for(table, camera)
-    assert (crop.size_px, crop.x0, crop.y0) == (360, 140, 60)
-    assert detector.with_config(DetectorConfig(input_scale="crop")).crop_for(table, camera) == crop
+    side = round(180 * detector.input_metres_per_px * sim_fx_px / 0.5)
+    assert abs(crop.size_px - side) <= 1
+    assert abs(crop.size_px - 360) <= 360 * 0.05
+    assert (crop.x0, crop.y0) == ((640 - crop.size_px) // 2, (480 - crop.size_px) // 2)
+    fixed = detector.with_config(DetectorConfig(input_scale="crop")).crop_for(table, camera)
+    assert (fixed.size_px, fixed.x0, fixed.y0) == (360, 140, 60)  # the pixel crop the weights were trained on
 
 
 def test_the_fused_default_backend_finds_the_same_grasps_as_eager() -> None:

@@ -11,7 +11,7 @@
     backend: "auto"             # auto (fastest agreeing path, measured once per CPU/torch/weights and cached) | eager | folded | fused | compiled
     precision: "auto"           # auto | fp32 | bf16 (AMX / AVX512-BF16 CPUs)
     input_size: 0               # px, multiple of 12; 0 = the checkpoint's (AE-GDN only)
-    symmetry: "rotations"       # none | rotations (4 passes, default) | dihedral (8): maps averaged over turned copies
+    symmetry: "none"            # none (one pass, default) | rotations (4 passes) | dihedral (8): maps averaged over turned copies
     # Where to look and which grasps to keep
     crop_size: 0                # px square centre crop; 0 = the largest that fits
     crop_offset: [0, 0]         # px [dx, dy]
