@@ -158,7 +158,8 @@ def test_a_run_writes_metrics_and_checkpoints_with_metadata(tmp_path: Path, data
     assert [line["epoch"] for line in lines] == [1, 2]
     assert [line["step"] for line in lines] == [1, 2]
     assert set(lines[0]) >= {"epoch", "step", "elapsed_s", "train_s", "lr", "loss", "accuracy", "test_images"}
-    assert set(lines[0]["loss"]) == {"total", "quality", "cos2", "sin2", "width", "giou"}
+    assert set(lines[0]["loss"]) == {"total", "quality", "cos2", "sin2", "width", "giou", "distil"}
+    assert lines[0]["loss"]["distil"] == 0.0  # no teacher, no distillation term
     assert set(lines[0]["accuracy"]) == {"0.25", "0.30", "0.35"}
     assert lines[0]["test_images"] == 1
     assert 0 < lines[0]["elapsed_s"] <= lines[1]["elapsed_s"]
