@@ -18,11 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from aegdn_core.camera import matrix_from_xyz_quat
-from aegdn_core.checkpoint import save_checkpoint
-from aegdn_core.model import ModelConfig, build_model
 from aegdn_ros.executor import EXECUTOR_PARAMETERS
 from aegdn_ros.pick_planning import FRANKA_TOOL_OFFSET_M
 from grasp_sim_bridge.config import SimConfig
@@ -31,20 +28,7 @@ from grasp_sim_bridge.trials import ChildProcesses, NodeProcessError, node_comma
 from grasp_sim_bridge.world import observation_hand_pose
 
 TRIALS_TIMEOUT_S = 240.0
-CONSTANT_WIDTH = 0.15
 ACCEPT_EVERY_PEAK = "-1000"
-
-
-@pytest.fixture(scope="module")
-def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("weights") / "random_init.safetensors"
-    torch.manual_seed(0)
-    model = build_model(ModelConfig())
-    with torch.no_grad():
-        model.width_head.weight.zero_()
-        model.width_head.bias.fill_(CONSTANT_WIDTH)
-    save_checkpoint(path, model, ModelConfig())
-    return path
 
 
 def _trials_command(weights: Path, log_dir: Path, trials: int) -> list[str]:

@@ -34,7 +34,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
-import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.action import ActionClient
 from rclpy.context import Context
@@ -42,8 +41,6 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.task import Future
 from std_msgs.msg import Header
 
-from aegdn_core.checkpoint import save_checkpoint
-from aegdn_core.model import ModelConfig, build_model
 from aegdn_interfaces.action import PickObjects as PickObjectsAction
 from aegdn_interfaces.msg import Grasp
 from aegdn_interfaces.srv import ExecuteGrasp, ResetScene
@@ -61,7 +58,6 @@ from grasp_sim_bridge.ycb import default_ycb_dir
 
 SHORT_LEASE_S = 2
 LEASE_ANNOUNCEMENT_NS = 500_000_000
-CONSTANT_WIDTH = 0.15
 ACCEPT_EVERY_PEAK = -1000.0
 EVENT_TIMEOUT_S = 120.0
 """Generous: picks, restarts and lease expiries on a loaded 2-core machine."""
@@ -106,19 +102,6 @@ def short_lease_profile(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rtps.insert(0, builtin)
     path = tmp_path_factory.mktemp("fastdds") / "short_lease.xml"
     tree.write(path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Seeded random-init weights whose width head predicts a constant opening the gripper can take."""
-    path = tmp_path_factory.mktemp("weights") / "random_init.safetensors"
-    torch.manual_seed(0)
-    model = build_model(ModelConfig())
-    with torch.no_grad():
-        model.width_head.weight.zero_()
-        model.width_head.bias.fill_(CONSTANT_WIDTH)
-    save_checkpoint(path, model, ModelConfig())
     return path
 
 
