@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.ndimage import gaussian_filter
 
 from aegdn_core.errors import InputError
@@ -255,3 +257,25 @@ def test_a_maximum_in_the_ignored_border_never_becomes_a_grasp() -> None:
 def test_a_negative_border_is_refused() -> None:
     with pytest.raises(InputError, match="ignore_border_px"):
         PostprocessConfig(ignore_border_px=-1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    height=st.integers(1, 70),
+    width=st.integers(1, 70),
+    sigma_px=st.sampled_from([0.5, 1.0, 2.0, 3.7, 8.0, 12.0]),
+    seed=st.integers(0, 2**16),
+)
+def test_decoding_smooths_exactly_as_scipys_gaussian_filter(
+    height: int, width: int, sigma_px: float, seed: int
+) -> None:
+    # OpenCV does the smoothing for speed; SPEC's decoding is defined by SciPy's filter, even for kernels
+    # wider than the map (reflected again and again at its edges).
+    rng = np.random.default_rng(seed)
+    maps = rng.random((4, height, width))
+    config = PostprocessConfig(quality_sigma_px=sigma_px, angle_sigma_px=sigma_px, width_sigma_px=sigma_px)
+    decoded = decode_maps(*maps, config=config)
+    assert np.allclose(decoded.quality, gaussian_filter(maps[0], sigma_px), rtol=0, atol=1e-6)
+    expected_angle = np.arctan2(gaussian_filter(maps[2], sigma_px), gaussian_filter(maps[1], sigma_px)) / 2
+    expected_angle = np.where(expected_angle >= math.pi / 2, expected_angle - math.pi, expected_angle)
+    assert np.allclose(decoded.angle_rad, expected_angle, rtol=0, atol=1e-5)

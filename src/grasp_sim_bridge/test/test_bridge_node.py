@@ -149,7 +149,12 @@ def test_frames_arrive_on_every_topic_with_matching_stamps(recorder: Recorder) -
     colour = stamps["color"]
     assert colour == sorted(set(colour)), "every frame has its own, later stamp"
     for key in ("depth", "info", "hand"):
-        assert set(colour[:-1]) <= set(stamps[key]), f"{key} misses stamps of colour frames"
+        # Within the window every topic was recorded in: the clear can fall between a frame's info and its colour
+        # image (they are separate messages), and the last colour image's partners may still be in flight.
+        assert stamps[key], f"no {key} message"
+        window = [s for s in colour[:-1] if s >= min(stamps[key])]
+        assert len(window) >= FRAMES_TO_COLLECT - 2, f"{key} starts late: {stamps[key][:3]} against {colour[:3]}"
+        assert set(window) <= set(stamps[key]), f"{key} misses stamps of colour frames"
     assert stamps["joints"]
 
 
