@@ -419,7 +419,9 @@ class NetworkPredictor(GraspPredictor):
 
     def _runs_on(self) -> str:
         weights = self.weights_path if self.weights_path is not None else "given in memory"
-        return f"weights {weights}, {self.inference_path()} on {self.device}, symmetry {self.config.symmetry}"
+        count = torch.get_num_threads()
+        threads = f" ({count} thread{'' if count == 1 else 's'})" if self.device.type == "cpu" else ""
+        return f"weights {weights}, {self.inference_path()} on {self.device}{threads}, symmetry {self.config.symmetry}"
 
 
 class GraspDetector(NetworkPredictor):

@@ -193,6 +193,9 @@ def load_detector(config: DetectorNodeConfig) -> GraspPredictor:
     """The predictor ``config.model`` with its weights, warmed up; a :class:`ParameterError` names the
     parameter at fault."""
     _check_device(config.device)
+    if config.inference_threads:
+        # Before the predictor is built: backend auto measures its candidates with the threads they will run on.
+        torch.set_num_threads(config.inference_threads)
     try:
         detector = make_predictor(
             config.model,

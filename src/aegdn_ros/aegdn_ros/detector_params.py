@@ -75,6 +75,7 @@ _IDENTITY_POSE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 _MAX_INPUT_SIZE_PX = 1200
 _MAX_IMAGE_SIDE_PX = 8192
 _LOWEST_QUALITY_THRESHOLD = -1e9
+_MAX_INFERENCE_THREADS = 256
 
 ParameterValue = bool | int | float | str | list[int] | list[float]
 
@@ -126,6 +127,15 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
         constraints="one of '', depth, rgb, rgbd",
     ),
     ParameterSpec("device", "cpu", "Torch device for inference.", read_only=True, constraints="cpu, cuda or cuda:N"),
+    ParameterSpec(
+        "inference_threads",
+        0,
+        "CPU threads of the network's forward (torch intra-op threads). 0: torch's default, one per core. "
+        "Fewer leave cores to the rest of the robot at the cost of rate: on two cores beside a 30 Hz camera "
+        "stream, 2 threads answered 90-98 % of the frame sets and 1 thread 72 % (latency_benchmark, README).",
+        read_only=True,
+        integer_range=(0, _MAX_INFERENCE_THREADS, 1),
+    ),
     ParameterSpec(
         "backend",
         "auto",
@@ -343,6 +353,7 @@ class DetectorNodeConfig:
     weights: str
     modality: str
     device: str
+    inference_threads: int
     backend: str
     precision: str
     input_size: int
@@ -519,6 +530,7 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         weights=weights,
         modality=read_choice(values, "modality", ("", *MODALITIES)),
         device=device,
+        inference_threads=_integer(values, "inference_threads"),
         backend=backend,
         precision=precision,
         input_size=_integer(values, "input_size"),

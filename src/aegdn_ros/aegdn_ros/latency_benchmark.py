@@ -442,6 +442,7 @@ def _detector_command(config: LatencyConfig) -> list[str]:
         "backend": config.backend,
         "precision": config.precision,
         "symmetry": config.symmetry,
+        "inference_threads": config.threads,
         "pose_source": "fixed",
         "quality_threshold": repr(ACCEPT_EVERY_PEAK),
     }
@@ -647,7 +648,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--symmetry", choices=SYMMETRY_SETS, default=defaults.symmetry, help="the detector's symmetry averaging"
     )
-    parser.add_argument("--threads", type=int, default=defaults.threads, help="torch threads for the forward timing")
+    parser.add_argument(
+        "--threads", type=int, default=defaults.threads, help="the detector's inference_threads, and its forward here"
+    )
     parser.add_argument("--forward-repeats", type=int, default=defaults.forward_repeats)
     parser.add_argument("--paced-frames", type=int, default=defaults.paced_frames)
     parser.add_argument("--paced-period", type=float, default=defaults.paced_period_s, help="seconds between frames")

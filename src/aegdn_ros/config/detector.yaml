@@ -8,6 +8,7 @@
     weights: ""                 # the model's weights; empty = AE-GDN's shipped / GR-ConvNet's peer weights (ggcnn needs one)
     modality: ""                # depth | rgb | rgbd; empty = the checkpoint's (AE-GDN only)
     device: "cpu"               # cpu | cuda | cuda:N
+    inference_threads: 0        # CPU threads of the forward; 0 = one per core (torch's default)
     backend: "auto"             # auto (fastest agreeing path, measured once per CPU/torch/weights and cached) | eager | folded | fused | compiled
     precision: "auto"           # auto | fp32 | bf16 (AMX / AVX512-BF16 CPUs)
     input_size: 0               # px, multiple of 12; 0 = the checkpoint's (AE-GDN only)

@@ -131,6 +131,8 @@ def test_the_yaml_file_lists_every_parameter_with_its_default() -> None:
     ("changes", "reason"),
     [
         ({"device": "gpu"}, "parameter 'device' must be cpu, cuda or cuda:N"),
+        ({"inference_threads": -1}, r"parameter 'inference_threads' must lie in \[0, 256\]"),
+        ({"inference_threads": 1.5}, "parameter 'inference_threads' must be an integer"),
         ({"modality": "rgbdd"}, "parameter 'modality' must be one of"),
         ({"input_size": 100}, r"parameter 'input_size' must lie in \[0, 1200\] in steps of 12"),
         ({"max_grasps": 0}, r"parameter 'max_grasps' must lie in \[1, 100\]"),
@@ -268,6 +270,19 @@ def test_the_node_switches_the_input_scale_and_keeps_what_the_weights_were_train
 def test_an_override_out_of_range_stops_the_node_naming_the_parameter(context: Context, weights: Path) -> None:
     with pytest.raises(ParameterError, match=r"parameter 'max_grasps'.*out of range"):
         _node(context, weights=str(weights), max_grasps=0)
+
+
+def test_the_node_runs_its_forward_on_the_threads_it_was_given(context: Context, weights: Path) -> None:
+    before = torch.get_num_threads()
+    try:
+        node = _node(context, weights=str(weights), backend="fused", inference_threads=1)
+        try:
+            assert torch.get_num_threads() == 1
+            assert "on cpu (1 thread)" in node._start_up_line()
+        finally:
+            node.destroy_node()
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_a_modality_other_than_the_checkpoints_stops_the_node(context: Context, weights: Path) -> None:

@@ -1,12 +1,16 @@
 """The YCB grasping benchmark: isolated, packed and pile scenes, every predictor through the same nodes.
 
   ros2 run grasp_sim_bridge benchmark --scenario {isolated,packed,pile,all} \\
-      --predictor {aegdn,grconvnet,blob,random,all} --rounds N --seed S [--json] [--out DIR]
+      --predictor {aegdn,grconvnet,blob,random,all} --rounds N --seed S [--json] [--out DIR] \\
+      [--workers W] [--ray-address ADDR]
 
 For each predictor it starts ``bridge``, ``detector`` (``model:=<predictor>``) and ``executor`` as
 processes, as ``trials`` does (a ROS domain of their own, loopback-only discovery), and plays every round
 of every chosen scenario with the same seeds, so all predictors meet the same scenes. The counting rules
-are :mod:`grasp_sim_bridge.benchmark_metrics`'s. Exit status: 0 when every round ran, 1 when a node died
+are :mod:`grasp_sim_bridge.benchmark_metrics`'s. With ``--workers W`` (W > 1) or ``--ray-address`` a
+predictor's planned rounds are split into W shards (:func:`split_rounds`), each played by its own nodes in
+its own ROS domain, in a spawned process or a Ray task; the records are merged back in plan order, so the
+tables and files have the form of a serial run's. Exit status: 0 when every round ran, 1 when a node died
 or a round could not run (the partial table is printed, with the round a dead node cut short counted as
 an error and each failed round's reason listed), 2 for unusable options or a missing objects folder or
 weights file, 130 on Ctrl-C (the partial table is printed too).
@@ -18,14 +22,19 @@ import argparse
 import dataclasses
 import json
 import logging
+import multiprocessing
+import os
 import signal
 import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rclpy
@@ -54,18 +63,23 @@ from grasp_sim_bridge.benchmark_metrics import (
 from grasp_sim_bridge.benchmark_outputs import SheetEntry, write_outputs
 from grasp_sim_bridge.benchmark_scenes import PILE_EXCLUDED_OBJECTS, SCENARIO_OBJECT_COUNTS
 from grasp_sim_bridge.pick_rounds import DEFAULT_MAX_CONSECUTIVE_FAILURES, RoundRules, pick_until_done
+from grasp_sim_bridge.ray_shards import check_address, ray_session
 from grasp_sim_bridge.report import PickRecord
 from grasp_sim_bridge.trials import (
     DEFAULT_MIN_QUALITY,
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_OK,
+    REQUIRED_DISCOVERY_RANGE,
     RESET_TIMEOUT_S,
+    STOP_GRACE_S,
+    TERM_GRACE_S,
     ChildProcesses,
     NodeProcessError,
     TrialOptions,
     TrialRunner,
     child_env,
+    describe_exit,
     discovery_is_loopback,
     node_commands,
     raise_interrupt,
@@ -79,9 +93,14 @@ from grasp_sim_bridge.ycb import YCB_BENCHMARK_OBJECTS, default_ycb_dir, load_yc
 
 __all__ = [
     "BenchmarkOptions",
+    "RoundShard",
+    "ShardResult",
     "main",
+    "merge_shards",
     "parse_args",
     "round_plan",
+    "run_round_shard",
+    "split_rounds",
 ]
 
 _LOG = logging.getLogger("benchmark")
@@ -97,6 +116,10 @@ KEPT_IMAGES = 30
 """Colour frames kept for the picture sheet: the observation of the next attempt is among the newest."""
 _SCENARIO_SEED_STRIDE = 1_000_000
 _ROUND_SEED_STRIDE = 100
+MAX_DOMAIN_ID = 101
+"""The highest ROS domain whose ports stay below Linux's ephemeral range: shards use D, D+1, ... up to it."""
+SHARD_EXIT_GRACE_S = STOP_GRACE_S + TERM_GRACE_S + 15.0
+"""After a stop, a shard process gets this long to stop its nodes and send its rounds before it is killed."""
 
 
 @dataclass(frozen=True)
@@ -121,6 +144,15 @@ class BenchmarkOptions:
     out: str = ""
     json: bool = False
     progress: bool = True
+    workers: int = 1
+    """Shards per predictor: 1 plays every round in this process, more in spawned processes or Ray tasks."""
+    ray_address: str = ""
+    """Where the shards run as Ray tasks (``ray_shards``); empty: spawned processes of this machine."""
+
+    @property
+    def sharded(self) -> bool:
+        """Whether rounds are played by shards rather than by this process."""
+        return self.workers > 1 or bool(self.ray_address)
 
     @property
     def objects_folder(self) -> Path:
@@ -181,6 +213,13 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchmarkOptions:
     parser.add_argument("--out", default="", help="write attempts.jsonl, results.md, success_rates.png, sheet.png")
     parser.add_argument("--json", action="store_true", help="end with one line of JSON")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--workers", type=_positive_int, default=1,
+                        help="shards of each predictor's rounds, each with its own nodes and ROS domain (the run's "
+                             "domain + shard number); 1 (default) plays them all in this process")
+    parser.add_argument("--ray-address", default="", metavar="ADDR",
+                        help="run the shards as tasks on a Ray cluster: auto (the one `ray start` joined), host:port, "
+                             "ray://host:port, or local (a Ray instance of WORKERS CPUs on 127.0.0.1); default: "
+                             "spawned processes of this machine")
     args = parser.parse_args(argv)  # fmt: skip
     if args.min_quality < 0.0:
         parser.error(f"--min-quality must be >= 0, got {args.min_quality}")
@@ -203,6 +242,8 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchmarkOptions:
         out=args.out,
         json=args.json,
         progress=not args.no_progress,
+        workers=args.workers,
+        ray_address=args.ray_address,
     )
 
 
@@ -330,8 +371,11 @@ class BenchmarkRunner(TrialRunner):
 
 @dataclass
 class _Progress:
+    """The rounds played so far and their first views; ``sheet_rounds[k]`` is the round ``sheet[k]`` shows."""
+
     rounds: list[RoundRecord] = field(default_factory=list)
     sheet: list[SheetEntry] = field(default_factory=list)
+    sheet_rounds: list[int] = field(default_factory=list)
 
 
 def _trial_options(options: BenchmarkOptions, predictor: str) -> TrialOptions:
@@ -358,10 +402,27 @@ def _run_predictor(
     options: BenchmarkOptions, predictor: str, env: dict[str, str], domain_id: int, log_dir: Path,
     progress: _Progress, bar: tqdm,
 ) -> None:  # fmt: skip
-    predictor_logs = log_dir / predictor
-    predictor_logs.mkdir(parents=True, exist_ok=True)
+    def count(record: RoundRecord) -> None:
+        done = [r for r in progress.rounds if r.predictor == predictor]
+        held = sum(a.success for r in done for a in r.attempts)
+        bar.set_postfix(predictor=predictor, held=f"{held}/{sum(len(r.attempts) for r in done)}", refresh=False)
+        bar.update()
+
+    _play_rounds(options, predictor, _plans(options), env, domain_id, log_dir / predictor, progress, count)
+
+
+def _play_rounds(
+    options: BenchmarkOptions, predictor: str, plans: Sequence[PlannedRound], env: dict[str, str], domain_id: int,
+    log_dir: Path, progress: _Progress, on_round: Callable[[RoundRecord], None],
+) -> None:  # fmt: skip
+    """Start the predictor's nodes in ``domain_id`` and play ``plans`` in order, adding each round to ``progress``.
+
+    What every run plays through, serial or a shard. A node dying raises :class:`NodeProcessError` (the round
+    it cut short attached) with the rounds before it in ``progress``.
+    """
+    log_dir.mkdir(parents=True, exist_ok=True)
     node_options = _trial_options(options, predictor)
-    with ChildProcesses(env, predictor_logs) as children:
+    with ChildProcesses(env, log_dir) as children:
         started = time.monotonic()
         for name, command in node_commands(node_options).items():
             children.start(name, command)
@@ -374,13 +435,16 @@ def _run_predictor(
         spinner.start()
         try:
             runner.wait_until_ready()
-            _LOG.info("%s: nodes ready after %.1f s", predictor, time.monotonic() - started)
-            for planned in _plans(options):
-                progress.rounds.append(runner.play(planned, predictor, progress.sheet))
-                done = [r for r in progress.rounds if r.predictor == predictor]
-                held = sum(a.success for r in done for a in r.attempts)
-                bar.set_postfix(predictor=predictor, held=f"{held}/{sum(len(r.attempts) for r in done)}", refresh=False)
-                bar.update()
+            _LOG.info("%s: nodes ready after %.1f s (ROS domain %d)", predictor, time.monotonic() - started, domain_id)
+            for planned in plans:
+                views = len(progress.sheet)
+                try:
+                    record = runner.play(planned, predictor, progress.sheet)
+                finally:
+                    # Also for the round a dead node cuts short: its first view, if it came, is on the sheet.
+                    progress.sheet_rounds += [len(progress.rounds)] * (len(progress.sheet) - views)
+                progress.rounds.append(record)
+                on_round(record)
         finally:
             executor.shutdown()
             runner.destroy_node()
@@ -388,8 +452,222 @@ def _run_predictor(
             spinner.join(timeout=10.0)
 
 
+@dataclass(frozen=True)
+class RoundShard:
+    """The rounds one shard plays: their positions in the predictor's plan, in order, and its ROS domain."""
+
+    index: int
+    domain_id: int
+    positions: tuple[int, ...]
+    plans: tuple[PlannedRound, ...]
+
+
+def split_rounds(plans: Sequence[PlannedRound], shards: int, domain_id: int) -> list[RoundShard]:
+    """Deal ``plans`` to ``shards`` shards in turn (so each gets its share of every scenario), keeping their order;
+    shard ``k`` runs in ROS domain ``domain_id + k``. Shards that would get no round are left out."""
+    if shards < 1:
+        raise InputError(f"shards must be >= 1, got {shards}")
+    if domain_id < 0 or domain_id + shards - 1 > MAX_DOMAIN_ID:
+        raise InputError(
+            f"{shards} shards from ROS domain {domain_id} need domains up to {domain_id + shards - 1}; "
+            f"the highest usable is {MAX_DOMAIN_ID} (give a lower --domain-id or fewer --workers)"
+        )
+    dealt = [
+        RoundShard(k, domain_id + k, tuple(range(k, len(plans), shards)), tuple(plans[k::shards]))
+        for k in range(shards)
+    ]
+    return [shard for shard in dealt if shard.plans]
+
+
+@dataclass(frozen=True)
+class ShardResult:
+    """What a shard played: its rounds in its plan order (the last one cut short when a node died), the first
+    views with the index of the round each shows, and, when it stopped early, why (``stopped_by``) and the
+    whole error (``error``, with the nodes' last lines)."""
+
+    shard: RoundShard
+    rounds: tuple[RoundRecord, ...]
+    sheet: tuple[SheetEntry, ...] = ()
+    sheet_rounds: tuple[int, ...] = ()
+    stopped_by: str = ""
+    error: str = ""
+
+
+def merge_shards(results: Sequence[ShardResult]) -> _Progress:
+    """The shards' rounds and views in the plan's order, as one serial run would have listed them."""
+    merged = _Progress()
+    rounds = sorted(
+        (result.shard.positions[k], record) for result in results for k, record in enumerate(result.rounds)
+    )
+    place = {position: k for k, (position, _) in enumerate(rounds)}
+    merged.rounds = [record for _, record in rounds]
+    views = sorted(
+        (result.shard.positions[round_index], k, entry)
+        for result in results
+        for k, (entry, round_index) in enumerate(zip(result.sheet, result.sheet_rounds, strict=True))
+    )
+    merged.sheet = [entry for _, _, entry in views]
+    merged.sheet_rounds = [place[position] for position, _, _ in views]
+    return merged
+
+
+def run_round_shard(options: BenchmarkOptions, predictor: str, shard: RoundShard, log_dir: str) -> ShardResult:
+    """Play one shard with nodes of its own in its ROS domain; what a spawned process or a Ray task runs.
+
+    A dead node ends the shard with the rounds played so far (the one cut short last); it is not raised.
+    The nodes' output goes to ``<log_dir>/<predictor>/shard-<k>`` on the machine that runs the shard.
+    """
+    # A Ray worker's environment is its machine's: discovery is held to loopback here too, for rclpy below.
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = REQUIRED_DISCOVERY_RANGE
+    shard_logs = Path(log_dir) / predictor / f"shard-{shard.index}"
+    env, domain_id = child_env(TrialOptions(domain_id=shard.domain_id), shard_logs)
+    progress = _Progress()
+    # The nodes inherit this thread's signal mask: a Ray worker blocks SIGINT, and its nodes would not stop on it.
+    mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    try:
+        _play_rounds(options, predictor, shard.plans, env, domain_id, shard_logs, progress, lambda record: None)
+    except NodeProcessError as err:
+        if err.unfinished is not None:
+            progress.rounds.append(err.unfinished)
+        return ShardResult(shard, tuple(progress.rounds), tuple(progress.sheet), tuple(progress.sheet_rounds),
+                           err.reason, f"shard {shard.index} (ROS domain {domain_id}): {err}")  # fmt: skip
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+    return ShardResult(shard, tuple(progress.rounds), tuple(progress.sheet), tuple(progress.sheet_rounds))
+
+
+def _shard_process(connection: Connection, options: BenchmarkOptions, predictor: str, shard: RoundShard,
+                   log_dir: str) -> None:  # fmt: skip
+    # A spawned process: its stop signals unwind the node clean-up, as the driver's do.
+    logging.basicConfig(level=logging.INFO, format="[benchmark] %(message)s", stream=sys.stderr)
+    set_stop_handler(raise_interrupt)
+    try:
+        result = run_round_shard(options, predictor, shard, log_dir)
+    except KeyboardInterrupt:
+        return
+    finally:
+        set_stop_handler(signal.SIG_IGN)
+    connection.send(result)
+    connection.close()
+
+
+def _failed_shard(shard: RoundShard, why: str) -> ShardResult:
+    """A shard that returned nothing: its process or task ended before it could report its rounds."""
+    return ShardResult(shard, (), stopped_by=f"shard {shard.index}: {why}",
+                       error=f"shard {shard.index} (ROS domain {shard.domain_id}): {why}")  # fmt: skip
+
+
+def _run_shards_in_processes(
+    options: BenchmarkOptions, predictor: str, shards: Sequence[RoundShard], log_dir: Path, bar: tqdm
+) -> list[ShardResult]:
+    context = multiprocessing.get_context("spawn")
+    running: dict[Any, tuple[Any, Connection, RoundShard]] = {}
+    results: list[ShardResult] = []
+    try:
+        for shard in shards:
+            receiver, sender = context.Pipe(duplex=False)
+            process = context.Process(target=_shard_process, args=(sender, options, predictor, shard, str(log_dir)),
+                                      name=f"shard-{shard.index}")  # fmt: skip
+            process.start()
+            sender.close()
+            running[process.sentinel] = (process, receiver, shard)
+        while running:
+            _collect(running, results, bar, wait([*running, *(r for _, r, _ in running.values())]))
+    finally:
+        if running:
+            # Interrupted or failed here: each shard stops its nodes on SIGTERM; killed if it takes too long.
+            set_stop_handler(signal.SIG_IGN)
+            for process, _, _ in running.values():
+                process.terminate()
+            deadline = time.monotonic() + SHARD_EXIT_GRACE_S
+            for process, receiver, _ in running.values():
+                process.join(max(0.0, deadline - time.monotonic()))
+                if process.is_alive():
+                    process.kill()
+                    process.join()
+                receiver.close()
+    return results
+
+
+def _collect(running: dict[Any, tuple[Any, Connection, RoundShard]], results: list[ShardResult], bar: tqdm,
+             ready: Sequence[Any]) -> None:  # fmt: skip
+    for sentinel, (process, receiver, shard) in list(running.items()):
+        if sentinel not in ready and receiver not in ready:
+            continue
+        try:
+            result = receiver.recv() if receiver.poll() else None
+        except EOFError:
+            result = None
+        if result is None:
+            process.join()
+            result = _failed_shard(shard, f"its process {describe_exit(process.exitcode or 0)}")
+        else:
+            process.join()
+        receiver.close()
+        del running[sentinel]
+        results.append(result)
+        bar.update(len(result.rounds))
+
+
+def _run_shards_on_ray(
+    ray: Any, options: BenchmarkOptions, predictor: str, shards: Sequence[RoundShard], log_dir: Path, bar: tqdm
+) -> list[ShardResult]:
+    # One CPU each, spread over the cluster's machines; never retried (a retry would replay rounds).
+    task = ray.remote(num_cpus=1, max_retries=0)(run_round_shard).options(scheduling_strategy="SPREAD")
+    pending = {task.remote(options, predictor, shard, str(log_dir)): shard for shard in shards}
+    results: list[ShardResult] = []
+    try:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for job in ready:
+                shard = pending.pop(job)
+                try:
+                    result = ray.get(job)
+                except ray.exceptions.RayError as err:
+                    result = _failed_shard(shard, f"its Ray task failed: {str(err).strip().splitlines()[0]}")
+                results.append(result)
+                bar.update(len(result.rounds))
+    finally:
+        for job in pending:
+            ray.cancel(job)  # raised as an interrupt in the task: its nodes are stopped
+    return results
+
+
+def _run_predictor_sharded(
+    options: BenchmarkOptions, predictor: str, domain_id: int, log_dir: Path, progress: _Progress, bar: tqdm,
+    ray: Any,
+) -> None:  # fmt: skip
+    """Play the predictor's plan in shards; their merged rounds join ``progress``. A shard stopped by a dead node
+    raises :class:`NodeProcessError` once every shard has ended, with the first such shard's reason."""
+    shards = split_rounds(_plans(options), options.workers, domain_id)
+    if ray is None:
+        results = _run_shards_in_processes(options, predictor, shards, log_dir, bar)
+    else:
+        results = _run_shards_on_ray(ray, options, predictor, shards, log_dir, bar)
+    merged = merge_shards(results)
+    offset = len(progress.rounds)
+    progress.rounds += merged.rounds
+    progress.sheet += merged.sheet
+    progress.sheet_rounds += [offset + k for k in merged.sheet_rounds]
+    stopped = sorted((result for result in results if result.stopped_by), key=lambda result: result.shard.index)
+    for result in stopped[1:]:
+        _LOG.error("%s", result.error)
+    if stopped:
+        raise NodeProcessError(stopped[0].error, stopped[0].stopped_by)
+
+
 def check_inputs(options: BenchmarkOptions) -> None:
-    """Raise :class:`InputError` with one line for a missing objects folder or weights file."""
+    """Raise :class:`InputError` with one line for a missing objects folder or weights file, a malformed Ray
+    address, or more shards than ROS domains."""
+    if options.ray_address:
+        check_address(options.ray_address)
+    if options.sharded and options.workers > MAX_DOMAIN_ID + 1:
+        raise InputError(f"--workers {options.workers}: at most {MAX_DOMAIN_ID + 1} shards, one ROS domain each")
+    if options.sharded and options.domain_id + options.workers - 1 > MAX_DOMAIN_ID:
+        raise InputError(
+            f"--workers {options.workers} from --domain-id {options.domain_id} needs ROS domains up to "
+            f"{options.domain_id + options.workers - 1}; the highest usable is {MAX_DOMAIN_ID}"
+        )
     load_ycb_objects(options.objects_folder)
     for predictor, weights in (("aegdn", options.aegdn_weights), ("grconvnet", options.grconvnet_weights)):
         if predictor in options.predictors and weights and not Path(weights).is_file():
@@ -398,6 +676,11 @@ def check_inputs(options: BenchmarkOptions) -> None:
         default = default_grconvnet_weights_path()
         if not default.is_file():
             raise InputError(f"GR-ConvNet weights {default} are missing (pass --grconvnet-weights)")
+
+
+def _shard_engine(options: BenchmarkOptions) -> Any:
+    """The Ray session the shards run on (the ``ray`` module), or None: spawned processes, or no shards."""
+    return ray_session(options.ray_address, options.workers) if options.ray_address else nullcontext(None)
 
 
 def _results(options: BenchmarkOptions, rounds: Sequence[RoundRecord]) -> list[BenchmarkResult]:
@@ -422,12 +705,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     log_dir = run_log_dir(options.log_dir, "aegdn-benchmark-")
     env, domain_id = child_env(TrialOptions(domain_id=options.domain_id), log_dir)
+    if options.sharded and options.domain_id < 0:
+        # The run's own domain, picked by process id, moved down so that every shard's domain is usable.
+        domain_id = min(domain_id, MAX_DOMAIN_ID + 1 - options.workers)
     plans = _plans(options)
+    domains = f"{domain_id}-{domain_id + options.workers - 1}" if options.sharded else str(domain_id)
     _LOG.info(
-        "%s x %s, %d round(s) each (%d scenes per predictor), seed %d, objects %s, ROS domain %d, logs in %s",
+        "%s x %s, %d round(s) each (%d scenes per predictor), seed %d, objects %s, ROS domain %s, logs in %s",
         ",".join(options.scenarios), ",".join(options.predictors), options.rounds, len(plans), options.seed,
-        options.objects_folder, domain_id, log_dir,
+        options.objects_folder, domains, log_dir,
     )  # fmt: skip
+    if options.sharded:
+        _LOG.info("%d shards per predictor, on %s", options.workers, options.ray_address or "spawned processes")
+    engine = ExitStack()
+    try:
+        ray = engine.enter_context(_shard_engine(options))
+    except InputError as err:  # the Ray cluster cannot be reached or refused us: nothing was played
+        _LOG.error("%s", err)
+        return EXIT_USAGE
+    with engine:
+        return _play_and_report(options, env, domain_id, log_dir, plans, ray)
+
+
+def _play_and_report(
+    options: BenchmarkOptions, env: dict[str, str], domain_id: int, log_dir: Path, plans: Sequence[PlannedRound],
+    ray: Any,
+) -> int:  # fmt: skip
     set_stop_handler(raise_interrupt)
     started = time.monotonic()
     status = EXIT_OK
@@ -437,7 +740,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         with bar, logging_redirect_tqdm():
             for predictor in options.predictors:
-                _run_predictor(options, predictor, env, domain_id, log_dir, progress, bar)
+                if options.sharded:
+                    _run_predictor_sharded(options, predictor, domain_id, log_dir, progress, bar, ray)
+                else:
+                    _run_predictor(options, predictor, env, domain_id, log_dir, progress, bar)
     except NodeProcessError as err:
         _LOG.error("%s", err)
         status, stopped_by = EXIT_FAILED, err.reason

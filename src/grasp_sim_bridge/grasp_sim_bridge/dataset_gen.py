@@ -1,8 +1,8 @@
 """The synthetic grasp dataset: wrist-camera views of simulated scenes, physics-verified labels, Jacquard layout.
 
 Run it as ``python -m grasp_sim_bridge.dataset_gen --out DIR --scenes N --workers W --seed S``
-(``--split test`` for the held-out objects, ``--resume`` to finish an interrupted run); see
-``src/grasp_sim_bridge/DATASET.md``.
+(``--split test`` for the held-out objects, ``--resume`` to finish an interrupted run, ``--ray-address ADDR``
+to spread the scenes over a Ray cluster's workers); see ``src/grasp_sim_bridge/DATASET.md``.
 
 Scene ``i`` is a pure function of the settings and ``i``: its world is built fresh from seed
 ``S + i`` (pybullet's results depend on a client's history, so no world is reused), its primary
@@ -32,7 +32,9 @@ import logging
 import math
 import multiprocessing
 import os
+import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -61,6 +63,7 @@ from grasp_sim_bridge.objects import (
     object_by_name,
     objects_for_split,
 )
+from grasp_sim_bridge.ray_shards import check_address, cluster_cpus, ray_session
 from grasp_sim_bridge.records import Frame
 from grasp_sim_bridge.stop_signals import raise_interrupt, set_stop_handler
 from grasp_sim_bridge.world import SimWorld, observation_hand_pose
@@ -71,6 +74,7 @@ __all__ = [
     "GENERATOR_VERSION",
     "LEDGER_DIR",
     "GeneratorConfig",
+    "RemoteSceneWorker",
     "SceneGenerator",
     "ScenePlan",
     "build_card",
@@ -81,6 +85,7 @@ __all__ = [
     "read_ledger",
     "render_view",
     "view_hand_pose",
+    "write_scene_files",
 ]
 
 _LOG = logging.getLogger(__name__)
@@ -486,11 +491,15 @@ def read_ledger(out_dir: str | os.PathLike[str]) -> dict[int, dict[str, Any]]:
 _WORKER: SceneGenerator | None = None
 
 
-def _init_worker(config: GeneratorConfig, out_dir: str, log_level: int) -> None:
-    global _WORKER
+def _set_worker_logging(log_level: int) -> None:
     logging.basicConfig(level=log_level, format="%(asctime)s %(processName)s %(levelname)s %(name)s: %(message)s")
     for name in _QUIET_LOGGERS:
         logging.getLogger(name).setLevel(max(log_level, logging.WARNING))
+
+
+def _init_worker(config: GeneratorConfig, out_dir: str, log_level: int) -> None:
+    global _WORKER
+    _set_worker_logging(log_level)
     _WORKER = SceneGenerator(config, out_dir)
 
 
@@ -498,6 +507,46 @@ def _run_in_worker(index: int) -> dict[str, Any]:
     if _WORKER is None:
         raise InputError("worker used before its initialiser ran")
     return _WORKER.generate(index)
+
+
+class RemoteSceneWorker:
+    """A Ray worker's generator: it makes each scene in a scratch folder of its own machine and hands the files
+    back as bytes, since a cluster's machines do not share the driver's disk; the driver writes them."""
+
+    def __init__(self, config: GeneratorConfig, log_level: int) -> None:
+        _set_worker_logging(log_level)
+        self._scratch = Path(tempfile.mkdtemp(prefix="aegdn-scenes-"))
+        self._generator = SceneGenerator(config, self._scratch)
+
+    def generate(self, index: int) -> tuple[dict[str, Any], dict[str, bytes]]:
+        """Scene ``index``'s ledger entry and every file it wrote (relative path: content); the scratch is emptied."""
+        entry = self._generator.generate(index)
+        files: dict[str, bytes] = {}
+        for path in sorted(p for p in self._scratch.rglob("*") if p.is_file()):
+            files[path.relative_to(self._scratch).as_posix()] = path.read_bytes()
+            path.unlink()
+        return entry, files
+
+    def close(self) -> None:
+        """Remove the scratch folder."""
+        shutil.rmtree(self._scratch, ignore_errors=True)
+
+
+def write_scene_files(out_dir: Path, files: dict[str, bytes]) -> None:
+    """Write a scene that a remote worker returned, as the worker would have: each file under its ``.partial-``
+    name, then renamed; the grasp file after the images and the ledger entry last (the scene is then complete)."""
+
+    def order(relative: str) -> tuple[bool, bool]:
+        return relative.startswith(LEDGER_DIR + "/"), relative.endswith("_grasps.txt")
+
+    for relative in sorted(files, key=order):
+        if Path(relative).is_absolute() or ".." in Path(relative).parts:
+            raise DatasetError(f"a worker returned a file outside the set: {relative}")
+        path = out_dir / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(PARTIAL_PREFIX + path.name)
+        partial.write_bytes(files[relative])
+        os.replace(partial, path)
 
 
 def _remove_partials(out_dir: Path) -> int:
@@ -544,13 +593,25 @@ def generate_dataset(
     resume: bool = False,
     progress: bool = True,
     log_level: int = logging.WARNING,
+    ray_address: str | None = None,
 ) -> dict[int, dict[str, Any]]:
     """Generate until ``config.scenes`` scenes are written under ``out_dir``; returns the whole ledger.
 
     ``workers <= 1`` runs in this process; otherwise that many spawned processes, each with its
-    own worlds. At most ``MAX_ATTEMPT_FACTOR · scenes`` indices are tried.
+    own worlds; with ``ray_address`` that many Ray workers of the cluster there (``local``: a Ray
+    instance of this machine, :mod:`grasp_sim_bridge.ray_shards`), each returning its scenes' files
+    for this process to write. At most ``MAX_ATTEMPT_FACTOR · scenes`` indices are tried.
     """
-    out = Path(out_dir)
+    if ray_address is None:
+        return _generate(config, Path(out_dir), workers, resume, progress, log_level, None)
+    # Connected first: an unreachable cluster leaves no half-begun set behind.
+    with ray_session(ray_address, max(1, workers)) as ray:
+        return _generate(config, Path(out_dir), workers, resume, progress, log_level, ray)
+
+
+def _generate(
+    config: GeneratorConfig, out: Path, workers: int, resume: bool, progress: bool, log_level: int, ray: Any
+) -> dict[int, dict[str, Any]]:
     out.mkdir(parents=True, exist_ok=True)
     ledger = _prepare_output(config, out, resume)
     written = sum(1 for entry in ledger.values() if entry["written"])
@@ -576,7 +637,9 @@ def generate_dataset(
         )
 
     try:
-        if workers <= 1:
+        if ray is not None:
+            _run_ray(ray, config, out, workers, log_level, indices, limit, lambda: written, record)
+        elif workers <= 1:
             generator = SceneGenerator(config, out)
             for name in _QUIET_LOGGERS:
                 logging.getLogger(name).setLevel(max(log_level, logging.WARNING))
@@ -628,6 +691,53 @@ def _run_pool(
                 record(job.get())
 
 
+def _run_ray(
+    ray: Any,
+    config: GeneratorConfig,
+    out: Path,
+    workers: int,
+    log_level: int,
+    indices: Iterator[int],
+    limit: int,
+    written: Callable[[], int],
+    record: Callable[[dict[str, Any]], None],
+) -> None:
+    """As :func:`_run_pool`, with one Ray actor per worker (at most two scenes queued on each); this process
+    writes the files the actors return."""
+    offered = cluster_cpus(ray)
+    if 0 < offered < workers:
+        # An actor the cluster has no CPU for would never start, and the scenes queued on it never end.
+        _LOG.warning("the Ray cluster offers %d CPUs: %d workers instead of %d", offered, offered, workers)
+        workers = offered
+    worker_class = ray.remote(num_cpus=1, max_restarts=0)(RemoteSceneWorker)
+    actors = [worker_class.remote(config, log_level) for _ in range(max(1, workers))]
+    queued = dict.fromkeys(range(len(actors)), 0)
+    in_flight: dict[Any, int] = {}
+    exhausted = False
+    try:
+        while True:
+            while not exhausted and len(in_flight) < 2 * len(actors) and written() + len(in_flight) < config.scenes:
+                index = next(indices)
+                if index >= limit:
+                    exhausted = True
+                    break
+                actor = min(queued, key=queued.__getitem__)
+                queued[actor] += 1
+                in_flight[actors[actor].generate.remote(index)] = actor
+            if not in_flight:
+                break
+            ready, _ = ray.wait(list(in_flight), num_returns=1)
+            for job in ready:
+                queued[in_flight.pop(job)] -= 1
+                entry, files = ray.get(job)
+                write_scene_files(out, files)
+                record(entry)
+        ray.get([actor.close.remote() for actor in actors])
+    finally:
+        for actor in actors:
+            ray.kill(actor)
+
+
 # ---- the card ----------------------------------------------------------------------------------
 
 
@@ -638,6 +748,7 @@ def build_card(
     command: str | None = None,
     wall_s: float | None = None,
     workers: int | None = None,
+    ray_address: str | None = None,
 ) -> dict[str, Any]:
     """The dataset card: counts, the object split, the settings and the measured label correctness."""
     written = [entry for _, entry in sorted(ledger.items()) if entry["written"]]
@@ -717,6 +828,7 @@ def build_card(
             "seconds_per_scene_mean": float(np.mean(seconds)) if seconds else None,
             "wall_seconds_last_run": wall_s,
             "workers_last_run": workers,
+            "ray_address": ray_address,
         },
         "label_check": label_check,
     }
@@ -739,7 +851,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--out", required=True, help="output folder (created)")
     parser.add_argument("--scenes", type=int, required=True, help="number of labelled scenes to write")
-    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)), help="worker processes")
+    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)),
+                        help="worker processes (with --ray-address: Ray workers, one CPU each)")
+    parser.add_argument("--ray-address", default=None, metavar="ADDR",
+                        help="spread the scenes over a Ray cluster: auto (the one `ray start` joined), host:port, "
+                             "ray://host:port, or local (a Ray instance of WORKERS CPUs on 127.0.0.1); default: "
+                             "local worker processes")
     parser.add_argument("--seed", type=int, default=0, help="scene i uses seed SEED + i")
     parser.add_argument("--split", choices=("train", "test"), default="train", help="object split to draw from")
     parser.add_argument("--resume", action="store_true", help="continue a set in OUT (same settings)")
@@ -806,6 +923,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     try:
         config = _config_from_args(args)
+        if args.ray_address is not None:
+            check_address(args.ray_address)
         if args.check_only:
             _check_settings(config, out)
             ledger = read_ledger(out)
@@ -813,15 +932,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             card = json.loads(card_path.read_text(encoding="utf-8")) if card_path.is_file() else None
         else:
             started = time.perf_counter()
-            ledger = generate_dataset(config, out, args.workers, args.resume, not args.no_progress, log_level)
+            ledger = generate_dataset(
+                config, out, args.workers, args.resume, not args.no_progress, log_level, args.ray_address
+            )
             wall_s = time.perf_counter() - started
-            card = build_card(config, ledger, None, command, wall_s, args.workers)
+            card = build_card(config, ledger, None, command, wall_s, args.workers, args.ray_address)
             write_card(out, card)
             _LOG.info("%d scenes in %.0f s with %d workers", card["counts"]["scenes"], wall_s, args.workers)
         if card is None:
             card = build_card(config, ledger, None, command)
         if args.check_labels > 0:
-            card["label_check"] = check_labels(config, str(out), ledger, args.check_labels, args.workers)
+            # The full-arm check runs here, in local processes: a cluster's worker count is not this machine's.
+            check_workers = args.workers if args.ray_address is None else min(args.workers, os.cpu_count() or 1)
+            card["label_check"] = check_labels(config, str(out), ledger, args.check_labels, check_workers)
             _LOG.info(
                 "full-arm label check: %d of %d held",
                 card["label_check"]["held"],
