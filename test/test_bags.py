@@ -33,7 +33,7 @@ from aegdn_core.camera import xyz_quat_from_matrix
 from aegdn_core.checkpoint import save_checkpoint
 from aegdn_core.model import ModelConfig, build_model
 from aegdn_interfaces.msg import GraspArray
-from aegdn_ros.bag_io import CAMERA_TOPICS, COLOR_TOPIC, DEPTH_TOPIC, BagReader
+from aegdn_ros.bag_io import CAMERA_TOPICS, COLOR_TOPIC, DEPTH_TOPIC, HAND_POSE_TOPIC, BagReader
 from aegdn_ros.conversions import depth_to_metres, time_to_ns
 from aegdn_ros.detector import load_detector
 from aegdn_ros.offline_detect import detect_bag, grasp_array_record, offline_config
@@ -144,6 +144,9 @@ def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _detector_params(weights: Path) -> list[tuple[str, object]]:
     return [
         ("weights", str(weights)),
+        # Exact and ready at once: backend auto would time every path at the first start (a minute here).
+        ("backend", "fused"),
+        ("precision", "fp32"),
         ("quality_threshold", ACCEPT_EVERY_PEAK),
         ("hand_camera_transform", _hand_camera()),
     ]
@@ -237,8 +240,11 @@ def node_grasps(detector_and_listener: tuple[subprocess.Popen, GraspListener]) -
     received: dict[str, Replayed] = {}
     for name in names:
         listener.take()
+        # Only what the detector subscribes to (its camera pose comes from TF): the player waits until every
+        # topic it plays has a subscriber, so an unread /hand_pose would hold each replay for the whole wait.
+        topics = [topic for topic in CAMERA_TOPICS if topic != HAND_POSE_TOPIC]
         command = ["ros2", "bag", "play", str(BAGS / name), "--rate", str(REPLAY_RATE), "--clock",
-                   "--wait-for-subscribers", "20"]  # fmt: skip
+                   "--wait-for-subscribers", "20", "--topics", *topics]  # fmt: skip
         result = subprocess.run(command, capture_output=True, text=True, timeout=REPLAY_TIMEOUT_S, check=False)
         assert result.returncode == 0, result.stderr
         time.sleep(SETTLE_S)  # the last frame set is still in the detector's hands
