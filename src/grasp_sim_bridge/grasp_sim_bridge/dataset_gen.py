@@ -491,10 +491,14 @@ def read_ledger(out_dir: str | os.PathLike[str]) -> dict[int, dict[str, Any]]:
 _WORKER: SceneGenerator | None = None
 
 
-def _set_worker_logging(log_level: int) -> None:
-    logging.basicConfig(level=log_level, format="%(asctime)s %(processName)s %(levelname)s %(name)s: %(message)s")
+def _quiet_libraries(log_level: int) -> None:
     for name in _QUIET_LOGGERS:
         logging.getLogger(name).setLevel(max(log_level, logging.WARNING))
+
+
+def _set_worker_logging(log_level: int) -> None:
+    logging.basicConfig(level=log_level, format="%(asctime)s %(processName)s %(levelname)s %(name)s: %(message)s")
+    _quiet_libraries(log_level)
 
 
 def _init_worker(config: GeneratorConfig, out_dir: str, log_level: int) -> None:
@@ -616,7 +620,7 @@ def _generate(
     ledger = _prepare_output(config, out, resume)
     written = sum(1 for entry in ledger.values() if entry["written"])
     limit = MAX_ATTEMPT_FACTOR * config.scenes
-    indices = _pending_indices(ledger)
+    feed = _IndexFeed(_pending_indices(ledger), limit, config.scenes, lambda: written)
     bar = tqdm(
         total=config.scenes,
         initial=min(written, config.scenes),
@@ -638,18 +642,14 @@ def _generate(
 
     try:
         if ray is not None:
-            _run_ray(ray, config, out, workers, log_level, indices, limit, lambda: written, record)
+            _run_ray(ray, config, out, workers, log_level, feed, record)
         elif workers <= 1:
             generator = SceneGenerator(config, out)
-            for name in _QUIET_LOGGERS:
-                logging.getLogger(name).setLevel(max(log_level, logging.WARNING))
-            while written < config.scenes:
-                index = next(indices)
-                if index >= limit:
-                    break
+            _quiet_libraries(log_level)
+            while (index := next(feed.take(0, 1), None)) is not None:
                 record(generator.generate(index))
         else:
-            _run_pool(config, out, workers, log_level, indices, limit, lambda: written, record)
+            _run_pool(config, out, workers, log_level, feed, record)
     finally:
         bar.close()
     if written < config.scenes:
@@ -657,14 +657,34 @@ def _generate(
     return ledger
 
 
+@dataclass
+class _IndexFeed:
+    """The scene indices to start next: while the window has room and the set still lacks scenes, and none at or
+    past ``limit`` (the first one there ends the feed for good)."""
+
+    indices: Iterator[int]
+    limit: int
+    scenes: int
+    written: Callable[[], int]
+    exhausted: bool = False
+
+    def take(self, in_flight: int, window: int) -> Iterator[int]:
+        """Indices to start now, with ``in_flight`` scenes already started and at most ``window`` at a time."""
+        while not self.exhausted and in_flight < window and self.written() + in_flight < self.scenes:
+            index = next(self.indices)
+            if index >= self.limit:
+                self.exhausted = True
+                return
+            in_flight += 1
+            yield index
+
+
 def _run_pool(
     config: GeneratorConfig,
     out: Path,
     workers: int,
     log_level: int,
-    indices: Iterator[int],
-    limit: int,
-    written: Callable[[], int],
+    feed: _IndexFeed,
     record: Callable[[dict[str, Any]], None],
 ) -> None:
     """Feed scene indices to ``workers`` spawned processes, at most two each in flight, until enough are written."""
@@ -672,13 +692,8 @@ def _run_pool(
     window = 2 * workers
     with context.Pool(workers, initializer=_init_worker, initargs=(config, str(out), log_level)) as pool:
         in_flight: list[Any] = []
-        exhausted = False
         while True:
-            while not exhausted and len(in_flight) < window and written() + len(in_flight) < config.scenes:
-                index = next(indices)
-                if index >= limit:
-                    exhausted = True
-                    break
+            for index in feed.take(len(in_flight), window):
                 in_flight.append(pool.apply_async(_run_in_worker, (index,)))
             if not in_flight:
                 break
@@ -697,9 +712,7 @@ def _run_ray(
     out: Path,
     workers: int,
     log_level: int,
-    indices: Iterator[int],
-    limit: int,
-    written: Callable[[], int],
+    feed: _IndexFeed,
     record: Callable[[dict[str, Any]], None],
 ) -> None:
     """As :func:`_run_pool`, with one Ray actor per worker (at most two scenes queued on each); this process
@@ -713,14 +726,9 @@ def _run_ray(
     actors = [worker_class.remote(config, log_level) for _ in range(max(1, workers))]
     queued = dict.fromkeys(range(len(actors)), 0)
     in_flight: dict[Any, int] = {}
-    exhausted = False
     try:
         while True:
-            while not exhausted and len(in_flight) < 2 * len(actors) and written() + len(in_flight) < config.scenes:
-                index = next(indices)
-                if index >= limit:
-                    exhausted = True
-                    break
+            for index in feed.take(len(in_flight), 2 * len(actors)):
                 actor = min(queued, key=queued.__getitem__)
                 queued[actor] += 1
                 in_flight[actors[actor].generate.remote(index)] = actor
