@@ -598,11 +598,9 @@ def _collect(running: dict[Any, tuple[Any, Connection, RoundShard]], results: li
             result = receiver.recv() if receiver.poll() else None
         except EOFError:
             result = None
+        process.join()
         if result is None:
-            process.join()
             result = _failed_shard(shard, f"its process {describe_exit(process.exitcode or 0)}")
-        else:
-            process.join()
         receiver.close()
         del running[sentinel]
         results.append(result)
