@@ -1,9 +1,10 @@
 """The main job end to end: ``ros2 run grasp_sim_bridge trials`` with bridge, detector and executor processes.
 
-Until trained weights exist the loop runs with a seeded random-init checkpoint, so these tests assert the
-mechanics (frames flow, a grasp is detected, the arm moves, an outcome is reported), not the success rate.
-The checkpoint's width head is set to a constant (0.15, i.e. about 4 cm at the table), because a random
-width head predicts openings wider than the gripper and every grasp would then be rightly refused.
+These tests assert the mechanics (frames flow, a grasp is detected, the arm moves, an outcome is reported),
+not the success rate. The trials that must reach the arm run the shipped weights, whose grasps lie on the
+object: a seeded random-init checkpoint's peaks fall anywhere in the view, and one CI run drew two grasps the
+arm could not reach. Those that only start and stop the loop use the random checkpoint (its width head set
+to a constant 0.15, about 4 cm at the table, an opening the gripper can take).
 """
 
 from __future__ import annotations
@@ -31,10 +32,12 @@ TRIALS_TIMEOUT_S = 240.0
 ACCEPT_EVERY_PEAK = "-1000"
 
 
-def _trials_command(weights: Path, log_dir: Path, trials: int) -> list[str]:
+def _trials_command(weights: Path | None, log_dir: Path, trials: int) -> list[str]:
+    """``weights`` None: the detector's own default, the shipped weights."""
+    chosen = [] if weights is None else ["--weights", str(weights)]
     return [
         "ros2", "run", "grasp_sim_bridge", "trials", "--trials", str(trials), "--json", "--no-progress",
-        "--weights", str(weights), "--min-quality", ACCEPT_EVERY_PEAK, "--log-dir", str(log_dir),
+        *chosen, "--min-quality", ACCEPT_EVERY_PEAK, "--log-dir", str(log_dir),
         # Exact and ready at once: backend auto times every path at the first start, compiled compiles at each.
         "--detector-param", "backend:=fused", "--detector-param", "precision:=fp32",
     ]  # fmt: skip
@@ -53,9 +56,9 @@ def _is_running(pid: int) -> bool:
 
 
 @pytest.mark.slow
-def test_two_trials_detect_grasps_move_the_arm_and_report_outcomes(random_weights: Path, tmp_path: Path) -> None:
+def test_two_trials_detect_grasps_move_the_arm_and_report_outcomes(tmp_path: Path) -> None:
     result = subprocess.run(
-        _trials_command(random_weights, tmp_path, 2),
+        _trials_command(None, tmp_path, 2),
         capture_output=True, text=True, timeout=TRIALS_TIMEOUT_S, check=False,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr

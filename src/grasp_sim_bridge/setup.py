@@ -27,6 +27,7 @@ setup(
             f"dataset_gen = {PACKAGE}.dataset_gen:main",
             f"physics_eval = {PACKAGE}.physics_eval:main",
             f"empty_table = {PACKAGE}.empty_table:main",
+            f"calibrate_threshold = {PACKAGE}.calibrate_threshold:main",
             f"make_sample_bags = {PACKAGE}.make_sample_bags:main",
         ]
     },

@@ -24,6 +24,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 
 from aegdn_core.backend_choice import BACKEND_CHOICES, PRECISION_CHOICES
+from aegdn_core.calibration import shipped_quality_threshold
 from aegdn_core.camera import matrix_from_xyz_quat
 from aegdn_core.errors import InputError
 from aegdn_core.grasp_checks import COLLISION_MODES, GraspCheckConfig
@@ -202,8 +203,10 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ),
     ParameterSpec(
         "quality_threshold",
-        0.2,
-        "Grasps need a quality above this. Negative values accept every peak (for untrained test weights).",
+        shipped_quality_threshold(),
+        "Grasps need a quality above this. The default is calibrated for the shipped weights so that an empty "
+        "table gets no grasp (ros2 run grasp_sim_bridge calibrate_threshold calibrates other weights). "
+        "Negative values accept every peak (for untrained test weights).",
         float_range=(_LOWEST_QUALITY_THRESHOLD, 1.0),
     ),
     ParameterSpec(

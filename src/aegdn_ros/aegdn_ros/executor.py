@@ -255,28 +255,38 @@ class _PeerWatch:
     """Whether one peer the executor needs is in the ROS graph; logs once when it goes and once when it is back.
 
     Thread-safe: the idle watch timer and a running pick both ask it. Losses are logged only for a peer
-    seen before, so a node started ahead of its peers stays quiet until they appear.
+    seen before, so a node started ahead of its peers stays quiet until they appear. The absence of a peer
+    never seen is timed from a pick's first look, not from the idle watch's: a detector discovered only as
+    the first pick starts is discovery lag, not a loss.
     """
 
-    def __init__(self, description: str, present: Callable[[], bool], node: Node) -> None:
+    def __init__(
+        self, description: str, present: Callable[[], bool], node: Node, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.description = description
         self._present = present
         self._node = node
+        self._clock = clock
         self._lock = threading.Lock()
         self._absent_since_s: float | None = None
         self._seen = False
         self._lost = False
 
-    def lost(self) -> bool:
-        """Look now: True once the peer has been absent for ``PEER_LOSS_GRACE_S`` in a row."""
+    def lost(self, *, idle: bool = False) -> bool:
+        """Look now: True once the peer has been absent for ``PEER_LOSS_GRACE_S`` in a row.
+
+        ``idle``: the look is the idle watch's, which starts no absence clock for a peer never seen.
+        """
         present = self._present()
-        now_s = time.monotonic()
+        now_s = self._clock()
         with self._lock:
             if present:
                 self._absent_since_s = None
                 if self._lost and self._seen:
                     self._node.get_logger().info(f"{self.description} is back")
                 self._seen, self._lost = True, False
+                return False
+            if idle and not self._seen and not self._lost:
                 return False
             if self._absent_since_s is None:
                 self._absent_since_s = now_s
@@ -450,7 +460,7 @@ class GraspExecutorNode(Node):
 
     def _on_watch_peers(self) -> None:
         for watch in (self._detector_watch, *self._service_watches.values()):
-            watch.lost()
+            watch.lost(idle=True)
 
     def _newest_stamp_ns(self) -> int:
         with self._grasps_ready:

@@ -19,7 +19,7 @@
     roi: [0, 0, 0, 0]           # px [x, y, width, height]; width or height 0 = none
     input_scale: "metric"       # metric (crop side from fx and the scene's depth) | crop (the weights' pixel crop)
     depth_radius: 5             # px half-window for the median grasp depth
-    quality_threshold: 0.2
+    quality_threshold: 0.21
     max_grasps: 5
     min_peak_distance: 20       # network px
     ignore_border: 0            # network px along each edge of the quality map where no grasp is taken

@@ -12,7 +12,7 @@ import signal
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +58,12 @@ def _bag_times_ns() -> list[int]:
     return [T0_NS + round(offset * 1e9) for offset in OFFSETS_S]
 
 
+def _bag_topic_times_ns(topic: str) -> list[int]:
+    """The stamps of one topic in the timing bag, which alternates hand poses (even indices) and images."""
+    first = 0 if topic == HAND_POSE_TOPIC else 1
+    return _bag_times_ns()[first::2]
+
+
 @pytest.fixture(scope="module")
 def timing_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Alternating hand poses and small images, each stamped with its bag time."""
@@ -68,7 +74,7 @@ def timing_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
         writer.add_topic(COLOR_TOPIC, "sensor_msgs/msg/Image")
         for index, t_ns in enumerate(_bag_times_ns()):
             header = Header(stamp=ns_to_time(t_ns), frame_id="base_link")
-            if index % 2:
+            if t_ns in _bag_topic_times_ns(COLOR_TOPIC):
                 writer.write(COLOR_TOPIC, t_ns, serialize_message(array_to_image(image + index, "rgb8", header)))
             else:
                 writer.write(HAND_POSE_TOPIC, t_ns, serialize_message(PoseStamped(header=header)))
@@ -106,10 +112,14 @@ class Listener:
             self.clock_ns.clear()
 
     def wait_for_count(self, count: int, timeout_s: float = WAIT_S) -> bool:
+        return self.wait_until(lambda arrivals: len(arrivals) >= count, timeout_s)
+
+    def wait_until(self, done: Callable[[list[tuple[float, str, int]]], bool], timeout_s: float = WAIT_S) -> bool:
+        """Whether ``done`` held for the arrivals so far (sorted by arrival) before ``timeout_s`` ran out."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._lock:
-                if len(self.arrivals) >= count:
+                if done(sorted(self.arrivals)):
                     return True
             time.sleep(0.02)
         return False
@@ -358,7 +368,8 @@ def test_loop_plays_again_until_ctrl_c_and_then_exits_cleanly(listener: Listener
          str(WAIT_S)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
-        assert listener.wait_for_count(2 * len(OFFSETS_S) + 1, timeout_s=RUN_TIMEOUT_S)
+        # Waiting for a third pass's first message shows the player goes on after two.
+        assert listener.wait_until(_two_passes_and_one_more_message, timeout_s=RUN_TIMEOUT_S), listener.arrivals
         process.send_signal(signal.SIGINT)
         _, stderr = process.communicate(timeout=WAIT_S)
     finally:
@@ -366,10 +377,25 @@ def test_loop_plays_again_until_ctrl_c_and_then_exits_cleanly(listener: Listener
             process.kill()
             process.wait()
     assert process.returncode == 0, stderr
-    stamps = [stamp for _, _, stamp in sorted(listener.arrivals)]
-    # Two whole passes in order, the second from the first message: a stray late arrival (seen once in CI)
-    # must not hide a wrong start, nor count as one.
-    assert _contains_in_order(stamps, _bag_times_ns() * 2), f"two whole passes not found in the arrivals {stamps}"
+    arrivals = sorted(listener.arrivals)
+    for topic in (HAND_POSE_TOPIC, COLOR_TOPIC):
+        assert _two_passes_on(topic, arrivals), f"two whole passes of {topic} not found in {arrivals}"
+
+
+def _two_passes_on(topic: str, arrivals: list[tuple[float, str, int]]) -> bool:
+    """Whether the topic's arrivals hold two whole passes of the bag in order, the second from its first message.
+
+    A stray late arrival (seen once in CI) must not hide a wrong start, nor count as one. Across topics the order
+    of arrival is the executor's (CI once took a pose before the image played 150 ms of bag time earlier), so only
+    each topic's own order is the player's to keep.
+    """
+    stamps = [stamp for _, name, stamp in arrivals if name == topic]
+    return _contains_in_order(stamps, _bag_topic_times_ns(topic) * 2)
+
+
+def _two_passes_and_one_more_message(arrivals: list[tuple[float, str, int]]) -> bool:
+    both = all(_two_passes_on(topic, arrivals) for topic in (HAND_POSE_TOPIC, COLOR_TOPIC))
+    return both and len(arrivals) > 2 * len(OFFSETS_S)
 
 
 def test_ros2_bag_play_delegates_to_the_player(listener: Listener, timing_bag: Path) -> None:

@@ -46,6 +46,7 @@ from rclpy.signals import SignalHandlerOptions
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from aegdn_core.calibration import shipped_quality_threshold
 from aegdn_core.camera import xyz_quat_from_matrix
 from aegdn_interfaces.msg import PickAttempt
 from aegdn_interfaces.srv import Detect, GetSceneObjects, PickObjects, ResetScene
@@ -141,9 +142,9 @@ def unfinished_on_node_loss(unfinished: Callable[[str], Any]) -> Iterator[None]:
         raise
 
 
-DEFAULT_MIN_QUALITY = 0.05
-"""The shipped weights' quality peaks lie at 0.1–0.5 (sparse synthetic labels); over 100 trials (seed 0) a
-threshold of 0.05 held 55 % against 41 % at the detector's own default, SPEC §5's 0.2."""
+DEFAULT_MIN_QUALITY = shipped_quality_threshold()
+"""The detector's own default, calibrated for the shipped weights on validation views so that an empty table
+gets no grasp (:mod:`aegdn_core.calibration`); other weights need their own (``calibrate_threshold``)."""
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ Where no launch_ros exists (ROS 2 from wheels) ``ros2 run grasp_sim_bridge trial
 three processes, runs the trials and prints the table.
 """
 
+from aegdn_core.calibration import shipped_quality_threshold
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
@@ -27,7 +28,11 @@ def generate_launch_description() -> LaunchDescription:
             DeclareLaunchArgument("seed", default_value="0", description="seed of the first scene"),
             DeclareLaunchArgument("object_count", default_value="1", description="objects in the first scene"),
             DeclareLaunchArgument("mode", default_value="single", description="executor mode: single or multi"),
-            DeclareLaunchArgument("min_quality", default_value="0.2", description="detector and executor floor"),
+            DeclareLaunchArgument(
+                "min_quality",
+                default_value=repr(shipped_quality_threshold()),
+                description="detector and executor floor; default: calibrated for the shipped weights",
+            ),
             Node(
                 package="grasp_sim_bridge",
                 executable="bridge",
