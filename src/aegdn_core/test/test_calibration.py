@@ -89,13 +89,14 @@ def test_the_shipped_record_belongs_to_the_shipped_weights_and_holds_its_own_evi
         calibration.empty_peaks, calibration.object_peaks, allowed_empty_views=calibration.allowed_empty_views
     )
     assert again.threshold == calibration.threshold, "the threshold is not the one its own peaks give"
-    assert len(calibration.empty_peaks) >= 100 and len(calibration.object_peaks) == len(calibration.empty_peaks)
+    assert len(calibration.empty_peaks) >= 100
+    assert len(calibration.object_peaks) == len(calibration.empty_peaks)
     assert calibration.object_views_with_grasp >= 0.9 * len(calibration.object_peaks), (
         "the threshold would leave more than a tenth of the views of an object without a grasp"
     )
 
 
-def test_every_view_of_a_calibration_record_is_a_float() -> None:
+def test_a_record_counts_the_views_with_a_grasp_on_each_side() -> None:
     record = calibrate_quality_threshold([0.1], [0.2]).as_json()
     assert isinstance(ThresholdCalibration.from_json(record), ThresholdCalibration)
-    assert record["empty_views_with_grasp"] == 0 and record["object_views_with_grasp"] == 1
+    assert (record["empty_views_with_grasp"], record["object_views_with_grasp"]) == (0, 1)

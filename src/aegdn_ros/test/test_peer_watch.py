@@ -70,7 +70,8 @@ def test_a_peer_seen_then_gone_is_lost_after_the_grace_even_while_idle_and_logge
     assert not peer.after(0.1).watch.lost(idle=True)
     kinds = [kind for kind, _ in peer.node.logger.lines]
     assert kinds == ["error", "info"], peer.node.logger.lines
-    assert "lost" in peer.node.logger.lines[0][1] and "is back" in peer.node.logger.lines[1][1]
+    assert "lost" in peer.node.logger.lines[0][1]
+    assert "is back" in peer.node.logger.lines[1][1]
 
 
 def test_a_short_gap_after_being_seen_is_not_a_loss() -> None:

@@ -27,9 +27,8 @@ from aegdn_core.camera import CameraIntrinsics
 from aegdn_core.pipeline import DetectorConfig, default_weights_path
 from aegdn_core.postprocess import PostprocessConfig
 from aegdn_core.predictors import make_predictor
-from grasp_sim_bridge.bridge import BRIDGE_PARAMETERS, bridge_config_from_values
+from grasp_sim_bridge.empty_table import scene_views
 from grasp_sim_bridge.records import Frame
-from grasp_sim_bridge.world import SimWorld
 
 __all__ = ["DEFAULT_SEED", "best_qualities", "main", "validation_views"]
 
@@ -38,21 +37,11 @@ EVERY_PEAK = -1e9
 """The threshold the views are scored with: every peak is kept, so each view's best quality is seen."""
 
 
-def validation_views(views: int, seed: int, progress: bool = False) -> tuple[list[Frame], list[Frame], CameraIntrinsics]:
+def validation_views(
+    views: int, seed: int, progress: bool = False
+) -> tuple[list[Frame], list[Frame], CameraIntrinsics]:
     """``views`` frames of one training object each and the same scenes with the object removed."""
-    with_object: list[Frame] = []
-    empty: list[Frame] = []
-    bridge_defaults = bridge_config_from_values({p.name: p.default for p in BRIDGE_PARAMETERS})
-    with SimWorld(bridge_defaults.sim, seed=seed) as world:
-        for index in tqdm(range(views), desc="render", unit="scene", disable=not progress, file=sys.stderr):
-            world.reset(seed=seed + index, n_objects=1, split="train")
-            with_object.append(world.render())
-            for body in world.object_ids:
-                world.remove_object(body)
-            empty.append(world.render())
-        config = world.config
-        intrinsics = CameraIntrinsics.from_k(world.intrinsics.ravel(), config.image_width_px, config.image_height_px)
-    return with_object, empty, intrinsics
+    return scene_views(views, seed, "train", with_object=True, progress=progress)
 
 
 def best_qualities(

@@ -28,11 +28,12 @@ from aegdn_core.postprocess import PostprocessConfig
 from aegdn_core.predictors import PUBLISHED_SYMMETRY, make_predictor
 from grasp_sim_bridge.benchmark_metrics import PREDICTOR_CHOICES, wilson_interval
 from grasp_sim_bridge.bridge import BRIDGE_PARAMETERS, bridge_config_from_values
+from grasp_sim_bridge.objects import Split
 from grasp_sim_bridge.records import Frame
 from grasp_sim_bridge.trials import DEFAULT_MIN_QUALITY
 from grasp_sim_bridge.world import SimWorld
 
-__all__ = ["CHECK_SETTINGS", "EmptyTableCount", "count_false_grasps", "empty_table_views", "main"]
+__all__ = ["CHECK_SETTINGS", "EmptyTableCount", "count_false_grasps", "empty_table_views", "main", "scene_views"]
 
 CHECK_SETTINGS: dict[str, GraspCheckConfig] = {
     "checks off": GraspCheckConfig(),
@@ -57,17 +58,32 @@ class EmptyTableCount:
 
 def empty_table_views(views: int, seed: int = 0, progress: bool = False) -> tuple[list[Frame], CameraIntrinsics]:
     """``views`` frames of the empty table from the observation pose, scene ``seed + i`` for view ``i``."""
-    frames: list[Frame] = []
+    _, empty, intrinsics = scene_views(views, seed, progress=progress)
+    return empty, intrinsics
+
+
+def scene_views(
+    views: int, seed: int, split: Split = "test", *, with_object: bool = False, progress: bool = False
+) -> tuple[list[Frame], list[Frame], CameraIntrinsics]:
+    """Scene ``seed + i`` with one object of ``split`` for view ``i``, as the bridge renders it from the
+    observation pose: the frames with the object (``with_object``; else none) and with it removed.
+
+    The object draws the scene's colours and light, so an emptied view looks like a cleared table.
+    """
+    kept: list[Frame] = []
+    empty: list[Frame] = []
     bridge_defaults = bridge_config_from_values({p.name: p.default for p in BRIDGE_PARAMETERS})
     with SimWorld(bridge_defaults.sim, seed=seed) as world:
         for index in tqdm(range(views), desc="render", unit="view", disable=not progress, file=sys.stderr):
-            world.reset(seed=seed + index, n_objects=1)  # the object only draws the scene's colours and light
+            world.reset(seed=seed + index, n_objects=1, split=split)
+            if with_object:
+                kept.append(world.render())
             for body in world.object_ids:
                 world.remove_object(body)
-            frames.append(world.render())
+            empty.append(world.render())
         config = world.config
         intrinsics = CameraIntrinsics.from_k(world.intrinsics.ravel(), config.image_width_px, config.image_height_px)
-    return frames, intrinsics
+    return kept, empty, intrinsics
 
 
 def count_false_grasps(

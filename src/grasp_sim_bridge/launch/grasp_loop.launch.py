@@ -11,12 +11,13 @@ Where no launch_ros exists (ROS 2 from wheels) ``ros2 run grasp_sim_bridge trial
 three processes, runs the trials and prints the table.
 """
 
-from aegdn_core.calibration import shipped_quality_threshold
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
+
+from aegdn_core.calibration import shipped_quality_threshold
 
 
 def generate_launch_description() -> LaunchDescription:

@@ -17,7 +17,7 @@ def test_each_scene_gives_a_view_with_its_object_and_the_same_view_emptied() -> 
     with_object, empty, intrinsics = validation_views(VIEWS, DEFAULT_SEED)
     assert len(with_object) == len(empty) == VIEWS
     assert (intrinsics.width, intrinsics.height) == with_object[0].depth_m.shape[::-1]
-    for full, bare in zip(with_object, empty):
+    for full, bare in zip(with_object, empty, strict=True):
         raised = np.nanmedian(bare.depth_m) - full.depth_m  # the object stands closer to the camera
         assert np.count_nonzero(raised > 0.01) > 50, "no object in the view meant to hold one"
         assert np.nanmax(np.abs(np.diff(bare.depth_m, axis=1))) < 0.01, "something is left on the emptied table"
@@ -25,14 +25,15 @@ def test_each_scene_gives_a_view_with_its_object_and_the_same_view_emptied() -> 
 
 def test_the_calibration_objects_are_training_objects_only() -> None:
     train = {spec.name for spec in objects_for_split("train")}
-    assert train and not train & {spec.name for spec in objects_for_split("test")}
+    assert train
+    assert not train & {spec.name for spec in objects_for_split("test")}
 
 
 def test_the_command_writes_a_record_whose_threshold_its_own_peaks_give(tmp_path, capsys) -> None:
     out = tmp_path / "threshold.json"
     assert main(["--views", str(VIEWS), "--out", str(out), "--no-progress"]) == 0
     record = read_calibration(out)
-    assert record.weights == default_weights_path().name and record.seed == DEFAULT_SEED
+    assert (record.weights, record.seed) == (default_weights_path().name, DEFAULT_SEED)
     assert len(record.empty_peaks) == len(record.object_peaks) == VIEWS
     assert record.threshold == calibrate_quality_threshold(record.empty_peaks, record.object_peaks).threshold
     assert record.empty_views_with_grasp == 0
