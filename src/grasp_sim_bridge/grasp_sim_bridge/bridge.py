@@ -170,7 +170,9 @@ BRIDGE_PARAMETERS: tuple[BridgeParameter, ...] = (
     BridgeParameter("renderer", "tiny", "tiny (as the synthetic set), egl, or auto (EGL if it loads, else tiny)."),
     BridgeParameter("randomize_appearance", True, "Random light per frame, colours per scene (as the synthetic set)."),
     BridgeParameter("depth_noise_std", 0.0, "Standard deviation (m) of Gaussian noise on valid depth pixels."),
-    BridgeParameter("depth_sensor", "ideal", "Published depth: ideal (as rendered) or realsense (aegdn_core."
+    # What a real camera gives: the shipped weights held 91 of 100 loop trials with it, 89 with ideal depth
+    # (docs/quality_threshold/), and were trained on its depth.
+    BridgeParameter("depth_sensor", "realsense", "Published depth: ideal (as rendered) or realsense (aegdn_core."
                     "depth_sensor's D435-like stereo model: holes at edges and in the shadow, noise growing with "
                     "depth squared, 1/32 px disparity steps; seeded by scene seed and frame count, so runs repeat)."),
     BridgeParameter("image_width", 640, "Camera image width (px)."),

@@ -3,7 +3,7 @@
   ros2 run grasp_sim_bridge calibrate_threshold [--views 200] [--seed 10000] [--allowed-empty-views 0]
                                                 [--weights W] [--out quality_threshold.json]
 
-Views are the bridge's (its default renderer, randomised colours and light, the observation pose), of
+Views are the bridge's (its default renderer, randomised colours and light, depth sensor, the observation pose), of
 training objects only and with seeds far from those the measurements use (``empty_table`` 0–99, the loop
 0–299, the benchmark 2026), so the threshold is never fitted to a test view. View ``i`` is scene
 ``seed + i`` with one object, rendered once as it stands and once with the object removed. The threshold

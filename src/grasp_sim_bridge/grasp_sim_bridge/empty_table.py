@@ -1,10 +1,10 @@
 """Does a predictor know when there is nothing to grasp? Rendered views of an empty table, grasps counted.
 
   ros2 run grasp_sim_bridge empty_table [--views 100] [--predictor aegdn,grconvnet,blob,random]
-                                        [--min-quality 0.05] [--seed 0] [--json]
+                                        [--min-quality Q] [--seed 0] [--json]
 
-Each view is the bridge's, rendered with the bridge node's default settings (renderer, randomised table
-colour and light) from the observation pose, every object removed. Every predictor sees the same views
+Each view is the bridge's, published with the bridge node's default settings (renderer, randomised table
+colour and light, depth sensor) from the observation pose, every object removed. Every predictor sees the same views
 with its published settings (:data:`aegdn_core.predictors.PUBLISHED_SYMMETRY`), once with the geometric
 checks off and once with ``require_support`` (:mod:`aegdn_core.grasp_checks`). A view counts when the
 predictor reports a usable grasp at or above ``--min-quality`` (the loop's threshold by default): a pick
@@ -17,7 +17,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from tqdm import tqdm
 
@@ -27,7 +27,7 @@ from aegdn_core.pipeline import DetectorConfig
 from aegdn_core.postprocess import PostprocessConfig
 from aegdn_core.predictors import PUBLISHED_SYMMETRY, make_predictor
 from grasp_sim_bridge.benchmark_metrics import PREDICTOR_CHOICES, wilson_interval
-from grasp_sim_bridge.bridge import BRIDGE_PARAMETERS, bridge_config_from_values
+from grasp_sim_bridge.bridge import BRIDGE_PARAMETERS, BridgeConfig, bridge_config_from_values, published_depth
 from grasp_sim_bridge.objects import Split
 from grasp_sim_bridge.records import Frame
 from grasp_sim_bridge.trials import DEFAULT_MIN_QUALITY
@@ -65,8 +65,9 @@ def empty_table_views(views: int, seed: int = 0, progress: bool = False) -> tupl
 def scene_views(
     views: int, seed: int, split: Split = "test", *, with_object: bool = False, progress: bool = False
 ) -> tuple[list[Frame], list[Frame], CameraIntrinsics]:
-    """Scene ``seed + i`` with one object of ``split`` for view ``i``, as the bridge renders it from the
-    observation pose: the frames with the object (``with_object``; else none) and with it removed.
+    """Scene ``seed + i`` with one object of ``split`` for view ``i``, as the bridge publishes it from the
+    observation pose (its renderer and depth sensor): the frames with the object (``with_object``; else none)
+    and with it removed, the scene's first and second frames.
 
     The object draws the scene's colours and light, so an emptied view looks like a cleared table.
     """
@@ -75,15 +76,20 @@ def scene_views(
     bridge_defaults = bridge_config_from_values({p.name: p.default for p in BRIDGE_PARAMETERS})
     with SimWorld(bridge_defaults.sim, seed=seed) as world:
         for index in tqdm(range(views), desc="render", unit="view", disable=not progress, file=sys.stderr):
-            world.reset(seed=seed + index, n_objects=1, split=split)
+            scene_seed = seed + index
+            world.reset(seed=scene_seed, n_objects=1, split=split)
             if with_object:
-                kept.append(world.render())
+                kept.append(_as_published(world.render(), bridge_defaults, scene_seed, 0))
             for body in world.object_ids:
                 world.remove_object(body)
-            empty.append(world.render())
+            empty.append(_as_published(world.render(), bridge_defaults, scene_seed, 1))
         config = world.config
         intrinsics = CameraIntrinsics.from_k(world.intrinsics.ravel(), config.image_width_px, config.image_height_px)
     return kept, empty, intrinsics
+
+
+def _as_published(frame: Frame, bridge: BridgeConfig, scene_seed: int, frame_index: int) -> Frame:
+    return replace(frame, depth_m=published_depth(frame, bridge.depth_sensor, scene_seed, frame_index))
 
 
 def count_false_grasps(

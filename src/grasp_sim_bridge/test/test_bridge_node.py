@@ -286,9 +286,9 @@ def test_an_unusable_parameter_is_refused_with_its_name(name: str, value: object
         bridge_config_from_values({**DEFAULTS, name: value})
 
 
-def test_the_depth_sensor_is_ideal_by_default_and_realsense_repeats_frame_for_frame() -> None:
-    assert bridge_config_from_values(DEFAULTS).depth_sensor is None
-    sensor = bridge_config_from_values({**DEFAULTS, "depth_sensor": "realsense"}).depth_sensor
+def test_the_depth_sensor_is_realsense_by_default_and_repeats_frame_for_frame() -> None:
+    assert bridge_config_from_values({**DEFAULTS, "depth_sensor": "ideal"}).depth_sensor is None
+    sensor = bridge_config_from_values(DEFAULTS).depth_sensor
     assert sensor == StereoDepthModel()
     depth = np.full((480, 640), 0.5, np.float32)
     depth[200:280, 280:360] = 0.45
