@@ -1,4 +1,4 @@
-"""The Fast DDS shared-memory clean-up shared by the suite (aegdn_ros.pytest_plugin) and the node runners."""
+"""The suite's own clean-up of Fast DDS shared memory (aegdn_ros.pytest_plugin)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from aegdn_ros.shm_cleanup import clean_fastdds_shm, shm_names_in_use, stale_fastdds_files
+from aegdn_ros.pytest_plugin import shm_names_in_use, stale_fastdds_files
 
 SHM_DIR = Path("/dev/shm")
 
@@ -37,20 +37,3 @@ def test_a_file_this_process_maps_is_in_use_and_one_it_closed_is_not() -> None:
     finally:
         mapped.unlink(missing_ok=True)
         closed.unlink(missing_ok=True)
-
-
-def test_the_clean_up_removes_only_the_unused_fastdds_files_made_since_the_run_began(tmp_path: Path) -> None:
-    old = tmp_path / "fastrtps_port7000"
-    old.write_bytes(b"\0" * mmap.PAGESIZE)
-    before = {old.name}
-    stale, live, other = tmp_path / "sem.fastrtps_port7001_mutex", tmp_path / "fastrtps_port7002", tmp_path / "notes"
-    for path in (stale, live, other):
-        path.write_bytes(b"\0" * mmap.PAGESIZE)
-    with live.open("r+b") as handle:
-        view = mmap.mmap(handle.fileno(), mmap.PAGESIZE)
-    try:
-        removed = clean_fastdds_shm(before, env={"PATH": ""}, shm_dir=tmp_path)  # no fastdds: our part alone
-    finally:
-        view.close()
-    assert removed == {stale.name}
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([old.name, live.name, other.name])

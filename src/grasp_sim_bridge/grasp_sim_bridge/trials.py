@@ -23,6 +23,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -50,7 +51,6 @@ from aegdn_core.camera import xyz_quat_from_matrix
 from aegdn_interfaces.msg import PickAttempt
 from aegdn_interfaces.srv import Detect, GetSceneObjects, PickObjects, ResetScene
 from aegdn_ros.detector_params import PoseSource
-from aegdn_ros.shm_cleanup import clean_fastdds_shm, fastdds_shm_files
 from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
 from grasp_sim_bridge.pick_rounds import DEFAULT_MAX_CONSECUTIVE_FAILURES, END_CLEARED, RoundRules, pick_until_done
 from grasp_sim_bridge.report import (
@@ -73,6 +73,7 @@ __all__ = [
     "TrialOptions",
     "TrialRunner",
     "child_env",
+    "clean_shared_memory",
     "describe_exit",
     "discovery_is_loopback",
     "main",
@@ -102,6 +103,7 @@ SELF_EXIT_GRACE_S = 5.0
 """After a Ctrl-C, which a terminal sends to every node too, the nodes get this long to stop on their own."""
 STOP_GRACE_S = 10.0
 TERM_GRACE_S = 5.0
+SHM_CLEAN_TIMEOUT_S = 30.0
 POLL_PERIOD_S = 0.25
 LOG_TAIL_LINES = 15
 EXIT_OK = 0
@@ -315,8 +317,6 @@ class ChildProcesses:
     env: dict[str, str]
     log_dir: Path
     children: list[_Child] = field(default_factory=list)
-    shm_before: set[str] = field(default_factory=fastdds_shm_files)
-    """The Fast DDS files in /dev/shm when this run began: only files made since are this run's to remove."""
 
     def __enter__(self) -> ChildProcesses:
         return self
@@ -357,7 +357,7 @@ class ChildProcesses:
             raise NodeProcessError(f"{name} (pid {child.process.pid}) is still running; not restarted")
         child.log.close()
         self.children.remove(child)
-        clean_fastdds_shm(self.shm_before, self.env)
+        clean_shared_memory(self.env)
         self.start(name, child.command, append=True)
 
     def _child(self, name: str) -> _Child:
@@ -411,7 +411,16 @@ class ChildProcesses:
         for child in self.children:
             child.log.close()
         self.children.clear()
-        clean_fastdds_shm(self.shm_before, self.env)
+        clean_shared_memory(self.env)
+
+
+def clean_shared_memory(env: dict[str, str]) -> None:
+    """``fastdds shm clean``: remove the Fast DDS segments that dead processes left in /dev/shm."""
+    fastdds = shutil.which("fastdds", path=env.get("PATH"))
+    if fastdds is None:
+        _LOG.warning("fastdds not found on PATH: shared-memory segments of killed nodes may remain")
+        return
+    subprocess.run([fastdds, "shm", "clean"], check=False, capture_output=True, timeout=SHM_CLEAN_TIMEOUT_S, env=env)
 
 
 def pick_record(attempt: PickAttempt) -> PickRecord:
