@@ -20,17 +20,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from tqdm import tqdm
-
 from aegdn_core.calibration import NO_PEAK, ThresholdCalibration, calibrate_quality_threshold
 from aegdn_core.camera import CameraIntrinsics
 from aegdn_core.pipeline import DetectorConfig, default_weights_path
 from aegdn_core.postprocess import PostprocessConfig
-from aegdn_core.predictors import make_predictor
-from grasp_sim_bridge.empty_table import scene_views
+from grasp_sim_bridge.empty_table import best_qualities, scene_views
 from grasp_sim_bridge.records import Frame
 
-__all__ = ["DEFAULT_SEED", "best_qualities", "main", "validation_views"]
+__all__ = ["DEFAULT_SEED", "main", "validation_views"]
 
 DEFAULT_SEED = 10_000
 EVERY_PEAK = -1e9
@@ -44,17 +41,13 @@ def validation_views(
     return scene_views(views, seed, "train", with_object=True, progress=progress)
 
 
-def best_qualities(
-    frames: Sequence[Frame], intrinsics: CameraIntrinsics, weights: str | None, progress: bool = False
+def _best_qualities(
+    frames: Sequence[Frame], intrinsics: CameraIntrinsics, weights: str | None, progress: bool
 ) -> list[float]:
-    """Each frame's best usable grasp quality by the AE-GDN detector with its defaults (NO_PEAK where none)."""
+    """Each frame's best quality by the AE-GDN detector with its defaults, every peak kept (NO_PEAK where none)."""
     config = DetectorConfig(postprocess=PostprocessConfig(quality_threshold=EVERY_PEAK))
-    detector = make_predictor("aegdn", weights, config=config)
-    peaks = []
-    for frame in tqdm(frames, desc="detect", unit="view", disable=not progress, file=sys.stderr):
-        valid = detector.detect(frame.rgb, frame.depth_m, intrinsics).valid
-        peaks.append(max((candidate.image.quality for candidate in valid), default=NO_PEAK))
-    return peaks
+    peaks = best_qualities(frames, intrinsics, "aegdn", config, weights, progress)
+    return [NO_PEAK if peak is None else peak for peak in peaks]
 
 
 def _summary(calibration: ThresholdCalibration) -> str:
@@ -85,8 +78,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     with_object, empty, intrinsics = validation_views(args.views, args.seed, progress)
     weights_name = Path(args.weights).name if args.weights else default_weights_path().name
     calibration = calibrate_quality_threshold(
-        best_qualities(empty, intrinsics, args.weights, progress),
-        best_qualities(with_object, intrinsics, args.weights, progress),
+        _best_qualities(empty, intrinsics, args.weights, progress),
+        _best_qualities(with_object, intrinsics, args.weights, progress),
         allowed_empty_views=args.allowed_empty_views,
         weights=weights_name,
         seed=args.seed,

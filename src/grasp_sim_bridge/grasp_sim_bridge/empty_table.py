@@ -33,7 +33,15 @@ from grasp_sim_bridge.records import Frame
 from grasp_sim_bridge.trials import DEFAULT_MIN_QUALITY
 from grasp_sim_bridge.world import SimWorld
 
-__all__ = ["CHECK_SETTINGS", "EmptyTableCount", "count_false_grasps", "empty_table_views", "main", "scene_views"]
+__all__ = [
+    "CHECK_SETTINGS",
+    "EmptyTableCount",
+    "best_qualities",
+    "count_false_grasps",
+    "empty_table_views",
+    "main",
+    "scene_views",
+]
 
 CHECK_SETTINGS: dict[str, GraspCheckConfig] = {
     "checks off": GraspCheckConfig(),
@@ -107,12 +115,26 @@ def count_false_grasps(
         checks=CHECK_SETTINGS[checks],
         symmetry=PUBLISHED_SYMMETRY.get(predictor, DetectorConfig().symmetry),
     )
-    detector = make_predictor(predictor, weights, config=config)
-    with_grasp = 0
-    for frame in frames:
-        valid = detector.detect(frame.rgb, frame.depth_m, intrinsics).valid
-        with_grasp += any(candidate.image.quality >= min_quality for candidate in valid)
+    peaks = best_qualities(frames, intrinsics, predictor, config, weights)
+    with_grasp = sum(peak is not None and peak >= min_quality for peak in peaks)
     return EmptyTableCount(predictor, checks, len(frames), with_grasp)
+
+
+def best_qualities(
+    frames: Sequence[Frame],
+    intrinsics: CameraIntrinsics,
+    predictor: str,
+    config: DetectorConfig,
+    weights: str | None = None,
+    progress: bool = False,
+) -> list[float | None]:
+    """Each frame's best usable grasp quality by ``predictor`` with ``config`` (None where it found none)."""
+    detector = make_predictor(predictor, weights, config=config)
+    peaks: list[float | None] = []
+    for frame in tqdm(frames, desc="detect", unit="view", disable=not progress, file=sys.stderr):
+        valid = detector.detect(frame.rgb, frame.depth_m, intrinsics).valid
+        peaks.append(max((candidate.image.quality for candidate in valid), default=None))
+    return peaks
 
 
 def _predictors(text: str) -> tuple[str, ...]:
