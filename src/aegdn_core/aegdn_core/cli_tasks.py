@@ -118,6 +118,7 @@ def _train_command(args: argparse.Namespace) -> int:
         input_size=args.input_size,
         hourglass=args.hourglass,
         pose_loss_on_grasps_only=args.pose_loss_on_grasps_only,
+        graded_labels=args.graded_labels,
         angle_weight=args.angle_weight,
         epochs=args.epochs,
         batch_size=args.batch_size,
@@ -171,6 +172,10 @@ def _add_train_parser(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--angle-weight", type=float, default=d.angle_weight, help="factor on the cos 2θ and sin 2θ terms (paper: 1)"
+    )
+    parser.add_argument(
+        "--graded-labels", action=argparse.BooleanOptionalAction, default=d.graded_labels,
+        help="quality target = each label's robustness grade where the set has grades (off: 1 on every label)",
     )
     parser.add_argument(
         "--attention", action=argparse.BooleanOptionalAction, default=d.attention, help="spatial and channel attention"

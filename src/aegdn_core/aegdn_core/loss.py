@@ -47,8 +47,9 @@ MATCH_SHORTLIST_SIZE = 8
 GIOU_TARGET = 0.5
 """An hourglass covers half of its own rectangle, so its best attainable IoU is about 0.5."""
 
-_POSITIVE_QUALITY = 0.5
-"""Target quality above which a pixel counts as a labelled grasp centre (targets are 0/1)."""
+_POSITIVE_QUALITY = 0.0
+"""Target quality above which a pixel counts as a labelled grasp centre: 1 for binary labels, the grade
+(at least one held run in the grading's trials) for graded ones; 0 off every label."""
 
 # Relative tolerance of the geometric predicates: as a fraction of an edge parameter, and, times
 # the squared size of the pair, in px² for the side tests and the parallel-edge test. Points this

@@ -1,8 +1,9 @@
 """Per-pixel training targets from labelled grasp rectangles (GG-CNN convention, SPEC §3).
 
 Inside the centre third of each rectangle along its opening axis (full jaw size across) a
-pixel gets quality 1, the rectangle's angle as ``cos 2a`` / ``sin 2a`` and its opening clipped
-to ``[0, width_scale_px]`` and divided by ``width_scale_px``. Every other pixel gets quality 0,
+pixel gets quality 1 (or the rectangle's robustness grade, where the labels are graded), the
+rectangle's angle as ``cos 2a`` / ``sin 2a`` and its opening clipped to ``[0, width_scale_px]`` and
+divided by ``width_scale_px``. Every other pixel gets quality 0,
 width 0 and angle 0 (so ``cos 2a = 1``, ``sin 2a = 0``).
 
 Pixel ``(x, y)`` (``x`` the column) is the centre of the pixel in column ``x``, row ``y``, as in
@@ -54,23 +55,34 @@ def make_targets(
     height: int,
     width: int,
     width_scale_px: float = WIDTH_SCALE_PX,
+    grades: Sequence[float] | None = None,
 ) -> GraspTargets:
     """Rasterise grasp rectangles into quality, angle and width targets of shape ``[height, width]``.
 
     Where centre regions overlap, the later rectangle in ``rectangles`` wins, so the angle and
-    width at a pixel always belong to one labelled grasp rather than a blend of several.
+    width at a pixel always belong to one labelled grasp rather than a blend of several. With
+    ``grades`` (one per rectangle, in [0, 1]) a rectangle's quality is its grade, and rectangles are
+    drawn from the weakest grade to the strongest, so where they overlap the more robust grasp wins.
     """
     if height <= 0 or width <= 0:
         raise InputError(f"target size must be positive, got {height}x{width}")
     if not math.isfinite(width_scale_px) or width_scale_px <= 0:
         raise InputError(f"width_scale_px must be positive and finite, got {width_scale_px}")
 
+    qualities = [1.0] * len(rectangles) if grades is None else [float(grade) for grade in grades]
+    if len(qualities) != len(rectangles):
+        raise InputError(f"{len(qualities)} grades for {len(rectangles)} rectangles")
+    if not all(math.isfinite(grade) and 0.0 <= grade <= 1.0 for grade in qualities):
+        raise InputError(f"grades must lie in [0, 1], got {qualities}")
+    order = sorted(range(len(rectangles)), key=qualities.__getitem__)  # stable: equal grades keep file order
+
     quality = np.zeros((height, width), dtype=np.float32)
     cos2 = np.ones((height, width), dtype=np.float32)
     sin2 = np.zeros((height, width), dtype=np.float32)
     width_map = np.zeros((height, width), dtype=np.float32)
 
-    for rect in rectangles:
+    for position in order:
+        rect = rectangles[position]
         values = (rect.center_x, rect.center_y, rect.angle_rad, rect.opening_px, rect.jaw_px)
         if not all(math.isfinite(v) for v in values):
             raise InputError(f"grasp rectangle has a non-finite field: {rect}")
@@ -85,7 +97,7 @@ def make_targets(
         polygon_fixed = [polygon.astype(np.int32).reshape(-1, 1, 2)]
         opening = min(max(rect.opening_px, 0.0), width_scale_px) / width_scale_px
         for target, value in (
-            (quality, 1.0),
+            (quality, qualities[position]),
             (cos2, math.cos(2.0 * rect.angle_rad)),
             (sin2, math.sin(2.0 * rect.angle_rad)),
             (width_map, opening),

@@ -3,20 +3,27 @@
 from __future__ import annotations
 
 import math
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from PIL import Image
 
 from aegdn_core.camera import CameraIntrinsics
 from aegdn_core.datasets import (
     JACQUARD_INTRINSICS,
     GraspDataset,
+    GraspSample,
     JacquardDataset,
+    grades_path,
     read_depth_tiff,
+    read_grasp_grades,
     read_jacquard_grasps,
+    write_grasp_grades,
     write_jacquard_grasps,
 )
 from aegdn_core.errors import DatasetError
@@ -129,6 +136,48 @@ def test_writing_a_non_finite_grasp_is_an_error(tmp_path: Path) -> None:
 def test_writing_into_a_missing_folder_is_a_dataset_error(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="cannot write Jacquard grasp file"):
         write_jacquard_grasps(tmp_path / "absent" / "g.txt", [GraspRectangle(1.0, 2.0, 0.0, 30.0, 6.0)])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(min_value=0.0, max_value=1.0), max_size=40))
+def test_grades_round_trip_within_their_written_decimals(grades: list[float]) -> None:
+    with tempfile.TemporaryDirectory() as folder:
+        path = grades_path(Path(folder) / "3_abc_grasps.txt")
+        write_grasp_grades(path, grades)
+        assert path.name == "3_abc_grades.txt"
+        assert read_grasp_grades(path, len(grades)) == pytest.approx(grades, abs=5e-5)
+
+
+@pytest.mark.parametrize("grade", [-0.01, 1.5, math.nan, math.inf])
+def test_a_grade_outside_zero_to_one_is_refused_when_written_and_when_read(tmp_path: Path, grade: float) -> None:
+    with pytest.raises(DatasetError, match=r"grade must lie in \[0, 1\]"):
+        write_grasp_grades(tmp_path / "g_grades.txt", [0.5, grade])
+    path = tmp_path / "h_grades.txt"
+    path.write_text(f"0.5\n{grade}\n")
+    with pytest.raises(DatasetError, match=r"h_grades.txt:2: a grasp grade must lie in \[0, 1\]"):
+        read_grasp_grades(path, 2)
+
+
+def test_a_grade_file_that_does_not_match_its_grasps_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "v_grades.txt"
+    path.write_text("0.5\n0.25\n")
+    with pytest.raises(DatasetError, match="has 2 grades for 3 grasps"):
+        read_grasp_grades(path, 3)
+    path.write_text("0.5\nhalf\n")
+    with pytest.raises(DatasetError, match="expected a grade, got 'half'"):
+        read_grasp_grades(path, 2)
+    with pytest.raises(DatasetError, match="is not a grasp file"):
+        grades_path(tmp_path / "v_RGB.png")
+
+
+def test_a_sample_refuses_grades_that_do_not_fit_its_rectangles() -> None:
+    image = np.zeros((4, 4, 3), np.uint8)
+    depth = np.ones((4, 4), np.float32)
+    rect = GraspRectangle(1.0, 1.0, 0.0, 2.0, 1.0)
+    with pytest.raises(DatasetError, match="2 grades for 1 rectangles"):
+        GraspSample(image, depth, (rect,), "o", "s", grades=(0.5, 0.5))
+    with pytest.raises(DatasetError, match=r"grades must lie in \[0, 1\]"):
+        GraspSample(image, depth, (rect,), "o", "s", grades=(1.25,))
 
 
 # --- the dataset on files made here ------------------------------------------------------------

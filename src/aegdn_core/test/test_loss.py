@@ -422,3 +422,15 @@ def test_pose_terms_can_be_limited_to_the_labelled_grasp_pixels() -> None:
     prediction[3][0, 0, 10, 10] = 1.3
     on_grasps = aegdn_loss(prediction, targets, truths, LossConfig(hourglass=False, pose_loss_on_grasps_only=True))
     assert on_grasps.width.item() == pytest.approx(1.0 / 16)
+
+
+def test_a_weakly_graded_label_still_counts_as_a_grasp_pixel_for_the_pose_terms() -> None:
+    size = 24
+    quality_t = torch.zeros(1, 1, size, size)
+    quality_t[0, 0, 10:14, 10:14] = 0.25  # one held run of four
+    targets = (quality_t, torch.ones(1, 1, size, size), torch.zeros(1, 1, size, size), torch.zeros(1, 1, size, size))
+    prediction = [t.clone() for t in targets]
+    prediction[3][0, 0, 10, 10] = 1.0
+    truths = [torch.tensor([[11.5, 11.5, 0.0, 45.0, 22.5]])]
+    on_grasps = aegdn_loss(prediction, targets, truths, LossConfig(hourglass=False, pose_loss_on_grasps_only=True))
+    assert on_grasps.width.item() == pytest.approx(1.0 / 16)

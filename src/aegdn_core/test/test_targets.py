@@ -110,3 +110,19 @@ def test_rectangle_with_nan_field_is_rejected() -> None:
     broken = GraspRectangle(center_x=math.nan, center_y=60.0, angle_rad=0.0, opening_px=30.0, jaw_px=20.0)
     with pytest.raises(InputError, match="non-finite"):
         make_targets([broken], HEIGHT, WIDTH)
+
+
+def test_a_graded_rectangle_marks_its_grade_and_the_stronger_of_two_overlapping_wins_in_any_order() -> None:
+    shifted = GraspRectangle(RECT.center_x + 4.0, RECT.center_y, RECT.angle_rad + 0.6, RECT.opening_px, RECT.jaw_px)
+    row, col = _pixel(RECT, 0.0, 0.0)
+    for rectangles, grades in (([RECT, shifted], [0.5, 0.25]), ([shifted, RECT], [0.25, 0.5])):
+        targets = make_targets(rectangles, HEIGHT, WIDTH, grades=grades)
+        assert targets.quality[row, col] == 0.5
+        assert targets.cos2[row, col] == pytest.approx(math.cos(2 * RECT.angle_rad), abs=1e-6)
+        assert set(np.unique(targets.quality)) == {0.0, 0.25, 0.5}
+
+
+@pytest.mark.parametrize("grades", [[1.5], [-0.1], [math.nan], [0.5, 0.5]])
+def test_grades_outside_zero_to_one_or_not_one_per_rectangle_are_refused(grades: list[float]) -> None:
+    with pytest.raises(InputError, match="grade"):
+        make_targets([RECT], HEIGHT, WIDTH, grades=grades)

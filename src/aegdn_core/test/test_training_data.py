@@ -13,6 +13,7 @@ import torch
 
 from aegdn_core.camera import CameraIntrinsics
 from aegdn_core.datasets import CornellDataset, GraspSample, JacquardDataset, rotate_zoom
+from aegdn_core.datasets.jacquard import grades_path, write_grasp_grades
 from aegdn_core.errors import DatasetError
 from aegdn_core.grasp import GraspRectangle
 from aegdn_core.pipeline import DetectorConfig
@@ -353,3 +354,19 @@ def test_the_cut_square_keeps_its_camera_and_augmentation_drops_it() -> None:
     square = training_data._cut_square(sample, CropResize(16, 0, 96, NETWORK_PX))
     assert square.intrinsics == CameraIntrinsics(100.0, 100.0, 47.5, 47.5, 96, 96)
     assert rotate_zoom(square, math.pi / 2, 0.8).intrinsics is None
+
+
+def test_a_graded_label_sets_its_quality_target_to_its_grade_through_augmentation_unless_grades_are_off(
+    tmp_path: Path,
+) -> None:
+    root = _write_synthetic(tmp_path, {"box": "train"}, views=1)
+    write_grasp_grades(grades_path(next(root.rglob("*_grasps.txt"))), [0.75])
+    dataset = JacquardDataset(root)
+    assert dataset.load(0).grades == (0.75,)
+    for augment in (False, True):
+        graded = GraspTrainingData(dataset, [0], "rgbd", NETWORK_PX, augment=augment, seed=5)[0]
+        assert graded.targets[0].max().item() == pytest.approx(0.75)
+        # The angle and width targets still mark the label where its quality is the grade.
+        assert (graded.targets[3][graded.targets[0] > 0] > 0).all()
+    binary = GraspTrainingData(dataset, [0], "rgbd", NETWORK_PX, graded_labels=False)[0]
+    assert binary.targets[0].max().item() == 1.0

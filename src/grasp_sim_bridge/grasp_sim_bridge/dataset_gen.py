@@ -47,14 +47,21 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from aegdn_core.datasets.jacquard import write_jacquard_grasps
+from aegdn_core.datasets.jacquard import grades_path, write_grasp_grades, write_jacquard_grasps
 from aegdn_core.depth_sensor import StereoDepthModel
 from aegdn_core.errors import DatasetError, InputError
 from aegdn_core.grasp import GraspRectangle
 from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
 from grasp_sim_bridge.config import RendererChoice, SimConfig
 from grasp_sim_bridge.floating_hand import FloatingHand, FloatingHandConfig, placed_objects
-from grasp_sim_bridge.labelling import LabelConfig, sample_candidates, select_for_verification, verify_candidates
+from grasp_sim_bridge.grading import GradingConfig, grade_candidates
+from grasp_sim_bridge.labelling import (
+    LabelConfig,
+    VerifiedCandidate,
+    sample_candidates,
+    select_for_verification,
+    verify_candidates,
+)
 from grasp_sim_bridge.objects import (
     DEFAULT_POOLS,
     OBJECT_POOLS,
@@ -110,6 +117,7 @@ _SCENE_STREAM = 12
 _LABEL_STREAM = 13
 _NOISE_STREAM = 14
 _LAYOUT_STREAM = 15
+_GRADE_STREAM = 16
 SceneLayout = Literal["drop", "packed", "pile", "empty"]
 """How a scene's objects are placed: dropped at random, the benchmark's packed or pile layout, or none."""
 EMPTY_SCENE_ID = "empty"
@@ -144,6 +152,8 @@ class GeneratorConfig:
     colours randomised (``SimConfig.randomize_appearance``). The stereo depth is the rendered depth through
     ``depth_sensor`` (holes, shadows, noise growing with distance², disparity steps); with ``None`` it is
     the rendered depth plus Gaussian noise whose std is drawn per scene from ``depth_noise_std_m``.
+    Labels: ``label`` proposes and verifies them, ``grading`` (when it runs more than the nominal trial)
+    grades each one by re-running it perturbed (:mod:`grasp_sim_bridge.grading`).
     """
 
     scenes: int
@@ -165,6 +175,7 @@ class GeneratorConfig:
     renderer: RendererChoice = "tiny"
     label: LabelConfig = field(default_factory=_default_label_config)
     hand: FloatingHandConfig = field(default_factory=_default_hand_config)
+    grading: GradingConfig = field(default_factory=GradingConfig)
 
     def __post_init__(self) -> None:
         problems: list[str] = []
@@ -203,6 +214,8 @@ class GeneratorConfig:
         """The settings as JSON-ready values, without ``scenes`` (a resumed run may ask for more)."""
         settings = asdict(self)
         settings.pop("scenes")
+        if not self.grading.graded:
+            settings.pop("grading")  # binary sets keep the settings they had before grading existed
         settings["sim"] = asdict(self.sim_config())
         settings["generator_version"] = GENERATOR_VERSION
         return json.loads(json.dumps(settings))
@@ -214,10 +227,12 @@ class GeneratorConfig:
             values = {k: v for k, v in settings.items() if k not in ("sim", "generator_version")}
             label = LabelConfig(**values.pop("label"))
             hand = FloatingHandConfig(**values.pop("hand"))
+            grading_values = values.pop("grading", {})
+            grading = GradingConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in grading_values.items()})
             sensor = values.pop("depth_sensor", None)  # absent before version 1.1: refused below, by version
             values["depth_sensor"] = None if sensor is None else StereoDepthModel(**sensor)
             values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-            config = cls(scenes=scenes, label=label, hand=hand, **values)
+            config = cls(scenes=scenes, label=label, hand=hand, grading=grading, **values)
         except (KeyError, TypeError) as err:
             raise DatasetError(f"unreadable generator settings: {err}") from err
         if config.content_settings() != settings:
@@ -405,13 +420,17 @@ class SceneGenerator:
             label_rng = np.random.default_rng([plan.seed, _LABEL_STREAM])
             sample = sample_candidates(frame, body_ids, world.table_id, config.label, label_rng)
             chosen = select_for_verification(sample.candidates, config.label.max_trials_per_scene, label_rng)
-            results = []
+            results: tuple[VerifiedCandidate, ...] = ()
+            held: list[VerifiedCandidate] = []
+            grades: tuple[float, ...] = ()
             if chosen:  # an empty table has nothing to verify
                 with FloatingHand(self._sim, config.hand) as hand:
                     hand.load_scene(placed_objects(world.client, specs, body_ids))
                     results = verify_candidates(hand, frame, chosen, body_ids, config.label)
+                    held = [result for result in results if result.trial.success]
+                    grade_rng = np.random.default_rng([plan.seed, _GRADE_STREAM])
+                    grades = grade_candidates(hand, frame, held, body_ids, config.label, config.grading, grade_rng)
             renderer = world.renderer_name
-        held = [result for result in results if result.trial.success]
         pixels = {
             spec.name: int(np.sum(frame.segmentation == body)) for spec, body in zip(specs, body_ids, strict=True)
         }
@@ -439,8 +458,16 @@ class SceneGenerator:
             "label_openings_m": [result.candidate.opening_m for result in held],
             "label_offsets_m": [result.candidate.grasp_offset_m for result in held],
         }
+        if config.grading.graded:
+            entry["label_grades"] = list(grades)
         if entry["written"]:
-            self._write_scene(plan, frame, body_ids, [result.candidate.rectangle for result in held])
+            self._write_scene(
+                plan,
+                frame,
+                body_ids,
+                [result.candidate.rectangle for result in held],
+                grades if config.grading.graded else None,
+            )
         entry["seconds"] = time.perf_counter() - started
         ledger = self._out / LEDGER_DIR
         ledger.mkdir(parents=True, exist_ok=True)
@@ -448,7 +475,12 @@ class SceneGenerator:
         return entry
 
     def _write_scene(
-        self, plan: ScenePlan, frame: Frame, body_ids: Sequence[int], rectangles: Sequence[GraspRectangle]
+        self,
+        plan: ScenePlan,
+        frame: Frame,
+        body_ids: Sequence[int],
+        rectangles: Sequence[GraspRectangle],
+        grades: Sequence[float] | None,
     ) -> None:
         folder = self._out / plan.object_id
         folder.mkdir(parents=True, exist_ok=True)
@@ -464,6 +496,10 @@ class SceneGenerator:
             f"{stem}_mask.png": _write_image(folder / f"{stem}_mask.png", objects.astype(np.uint8) * MASK_ON),
         }
         grasps_partial = folder / f"{PARTIAL_PREFIX}{stem}_grasps.txt"
+        if grades is not None:
+            grades_file = grades_path(folder / f"{stem}_grasps.txt")
+            partials[grades_file.name] = folder / f"{PARTIAL_PREFIX}{grades_file.name}"
+            write_grasp_grades(partials[grades_file.name], grades)
         write_jacquard_grasps(grasps_partial, rectangles)
         for name, partial in partials.items():
             os.replace(partial, folder / name)
@@ -822,6 +858,7 @@ def build_card(
             "opening_px": "verified opening_m * fx / z, z = median depth within 5 px of the centre",
             "jaw_px": "opening_px / 2",
             "grasp_depth_below_surface_m": config.label.grasp_depth_below_surface_m,
+            "grades": _grade_summary(config, written),
         },
         "files": {
             "rgb": "<object>/<view>_<object>_RGB.png, 640x480 uint8",
@@ -830,6 +867,8 @@ def build_card(
             f"{STEREO_DEPTH_STEP_M} m, -1 = invalid",
             "mask": "_mask.png, 255 on every object pixel",
             "grasps": "_grasps.txt, x;y;theta_deg;opening_px;jaw_px, theta clockwise on screen (Jacquard)",
+            "grades": "_grades.txt (graded sets only): one robustness grade in [0, 1] per line, in the grasp "
+            "file's line order",
         },
         "settings": config.content_settings(),
         "timing": {
@@ -839,6 +878,22 @@ def build_card(
             "ray_address": ray_address,
         },
         "label_check": label_check,
+    }
+
+
+def _grade_summary(config: GeneratorConfig, written: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """How the labels are graded and how the grades fall; None for a binary set."""
+    if not config.grading.graded:
+        return None
+    grades = np.asarray([grade for entry in written for grade in entry.get("label_grades", [])], dtype=np.float64)
+    steps = np.arange(config.grading.trials + 1) / config.grading.trials
+    return {
+        "method": "each held label re-run trials - 1 times by the floating hand, the grasp pose nudged and the "
+        "target's friction and mass scaled at random (grasp_sim_bridge.grading); grade = share of the trials "
+        "runs, the nominal one included, that held",
+        "trials": config.grading.trials,
+        "mean": float(grades.mean()) if grades.size else None,
+        "labels_by_grade": {f"{step:.4f}": int(np.sum(np.isclose(grades, step))) for step in steps[1:]},
     }
 
 
@@ -877,6 +932,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--packed-fraction", type=float, default=0.0, help="fraction of scenes in the packed layout")
     parser.add_argument("--pile-fraction", type=float, default=0.0, help="fraction of scenes in the pile layout")
     parser.add_argument("--empty-fraction", type=float, default=0.0, help="fraction of empty-table views (no grasp)")
+    parser.add_argument(
+        "--grade-trials", type=int, default=GradingConfig().trials,
+        help="runs that grade each held label, the nominal one included (1: binary labels; see grading.py)",
+    )
     parser.add_argument("--pools", nargs="+", choices=OBJECT_POOLS, default=list(DEFAULT_POOLS),
                         help="object pools of the split (default pybullet: the shipped set's objects)")
     parser.add_argument("--check-labels", type=int, default=50, help="labels to re-run with the full arm (0: none)")
@@ -895,7 +954,13 @@ def _config_from_args(args: argparse.Namespace) -> GeneratorConfig:
     if args.clutter_fraction is not None:
         config = replace(config, clutter_fraction=args.clutter_fraction)
     layouts = {"packed_fraction": args.packed_fraction, "pile_fraction": args.pile_fraction}
-    return replace(config, empty_fraction=args.empty_fraction, object_pools=tuple(args.pools), **layouts)
+    return replace(
+        config,
+        empty_fraction=args.empty_fraction,
+        object_pools=tuple(args.pools),
+        grading=replace(config.grading, trials=args.grade_trials),
+        **layouts,
+    )
 
 
 def _stored_settings(out_dir: str | os.PathLike[str]) -> dict[str, Any]:

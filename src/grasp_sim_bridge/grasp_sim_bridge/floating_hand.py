@@ -53,6 +53,7 @@ __all__ = [
     "FloatingHand",
     "FloatingHandConfig",
     "HandTrial",
+    "ObjectPhysics",
     "PlacedObject",
     "floating_hand_urdf",
     "placed_objects",
@@ -134,6 +135,26 @@ class PlacedObject:
     spec: ObjectSpec
     position_m: tuple[float, float, float]
     quaternion_xyzw: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class ObjectPhysics:
+    """How one trial's target object differs from the world's: its friction and mass, as factors.
+
+    The robustness grade of a label (:mod:`grasp_sim_bridge.grading`) re-runs a grasp with these
+    drawn at random; 1 and 1 is the world as it was simulated.
+    """
+
+    friction_scale: float = 1.0
+    mass_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, value in (("friction_scale", self.friction_scale), ("mass_scale", self.mass_scale)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise InputError(f"{name} must be finite and positive, got {value}")
+
+
+NOMINAL_PHYSICS = ObjectPhysics()
 
 
 @dataclass(frozen=True)
@@ -222,6 +243,7 @@ class FloatingHand:
         self._client: Any = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         self._connected = True
         self._objects: list[int] = []
+        self._masses_kg: list[float] = []
         self._hand = -1
         self._constraint = -1
         self._state = -1
@@ -287,6 +309,7 @@ class FloatingHand:
                 rollingFriction=sim.object_rolling_friction_m,
             )
             self._objects.append(body)
+        self._masses_kg = [float(client.getDynamicsInfo(body, -1)[0]) for body in self._objects]
         self._hand = client.loadURDF(self._urdf, list(_PARKING_POSITION_M))
         for finger in (0, 1):
             client.changeDynamics(
@@ -307,17 +330,40 @@ class FloatingHand:
 
     # ---- trials ------------------------------------------------------------------------------
 
-    def try_grasp(self, T_base_grasp: NDArray[np.floating], opening_m: float, object_index: int) -> HandTrial:
-        """Try one top-down grasp on the copied object ``object_index`` from the saved scene state."""
+    def try_grasp(
+        self,
+        T_base_grasp: NDArray[np.floating],
+        opening_m: float,
+        object_index: int,
+        physics: ObjectPhysics = NOMINAL_PHYSICS,
+    ) -> HandTrial:
+        """Try one top-down grasp on the copied object ``object_index`` from the saved scene state.
+
+        ``physics`` scales the target's friction and mass for this trial only.
+        """
         if self._state < 0:
             raise InputError("load_scene must be called before try_grasp")
         if not 0 <= object_index < len(self._objects):
             raise InputError(f"object_index must lie in [0, {len(self._objects)}), got {object_index}")
         if not 0.0 < opening_m <= PANDA_MAX_OPENING_M:
             raise InputError(f"opening {opening_m:.4f} m is outside (0, {PANDA_MAX_OPENING_M}] m")
+        self._set_target_physics(object_index, physics)
+        try:
+            return self._trial(T_base_grasp, opening_m, self._objects[object_index])
+        finally:
+            self._set_target_physics(object_index, NOMINAL_PHYSICS)
+
+    def _set_target_physics(self, object_index: int, physics: ObjectPhysics) -> None:
+        self._client.changeDynamics(
+            self._objects[object_index],
+            -1,
+            mass=self._masses_kg[object_index] * physics.mass_scale,
+            lateralFriction=self._sim.object_lateral_friction * physics.friction_scale,
+        )
+
+    def _trial(self, T_base_grasp: NDArray[np.floating], opening_m: float, target: int) -> HandTrial:
         config = self._config
         client = self._client
-        target = self._objects[object_index]
         hand_goal = hand_pose_from_grasp_pose(as_transform(T_base_grasp, "T_base_grasp"))
         start = hand_goal.copy()
         start[:3, 3] -= config.approach_distance_m * hand_goal[:3, 2]

@@ -15,7 +15,10 @@ from aegdn_core.datasets.jacquard import (
     JACQUARD_INTRINSICS,
     JacquardDataset,
     JacquardDepth,
+    grades_path,
+    read_grasp_grades,
     read_jacquard_grasps,
+    write_grasp_grades,
     write_jacquard_grasps,
 )
 from aegdn_core.datasets.sample import GraspDataset, GraspSample, read_depth_tiff, read_rgb_image
@@ -33,13 +36,16 @@ __all__ = [
     "JacquardDataset",
     "JacquardDepth",
     "Split",
+    "grades_path",
     "image_wise_split",
     "object_wise_split",
     "random_rotate_zoom",
     "read_cornell_rectangles",
     "read_depth_tiff",
+    "read_grasp_grades",
     "read_jacquard_grasps",
     "read_rgb_image",
     "rotate_zoom",
+    "write_grasp_grades",
     "write_jacquard_grasps",
 ]

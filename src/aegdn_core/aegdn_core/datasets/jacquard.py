@@ -9,6 +9,11 @@ screen (the opposite sign to our counter-clockwise convention, so ``angle_rad = 
 ``w`` the gripper opening and ``h`` the jaw size, both in pixels. The same ``(x, y, theta, w)``
 often repeats with several ``h``; every line is kept as its own rectangle, since evaluation counts
 a prediction correct when it matches any of them.
+
+Our synthetic sets may add a robustness grade per grasp (the fraction of perturbed physics re-runs
+that held, in [0, 1]) without touching Jacquard's files: ``<view>_<hash>_grades.txt`` beside the grasp
+file, one grade per line in the grasp file's line order. Jacquard's own readers ignore it; ours
+attaches it to the sample (``GraspSample.grades``), and views without it have no grades.
 """
 
 from __future__ import annotations
@@ -30,7 +35,10 @@ __all__ = [
     "JACQUARD_INTRINSICS",
     "JacquardDataset",
     "JacquardDepth",
+    "grades_path",
+    "read_grasp_grades",
     "read_jacquard_grasps",
+    "write_grasp_grades",
     "write_jacquard_grasps",
 ]
 
@@ -41,6 +49,7 @@ JacquardDepth = Literal["perfect", "stereo"]
 
 FIELDS_PER_GRASP = 5
 WRITE_DECIMALS = 5
+GRADE_DECIMALS = 4
 
 JACQUARD_INTRINSICS = CameraIntrinsics(fx=1906.0, fy=1906.0, cx=511.5, cy=511.5, width=1024, height=1024)
 """Jacquard's rendering camera (1024x1024) as we measured it from its labels (it publishes no intrinsics).
@@ -58,6 +67,7 @@ view of the dataset does is an assumption.
 """
 _GRASP_FILE = re.compile(r"^(?P<view>\d+)_(?P<hash>.+)_grasps\.txt$")
 _GRASP_SUFFIX = "_grasps.txt"
+_GRADES_SUFFIX = "_grades.txt"
 
 
 def read_jacquard_grasps(path: str | os.PathLike[str]) -> list[GraspRectangle]:
@@ -99,6 +109,49 @@ def write_jacquard_grasps(path: str | os.PathLike[str], rectangles: Iterable[Gra
         file.write_text("".join(f"{line}\n" for line in lines), encoding="ascii")
     except OSError as err:
         raise DatasetError(f"cannot write Jacquard grasp file {file}: {err}") from err
+
+
+def grades_path(grasp_file: str | os.PathLike[str]) -> Path:
+    """The grade file that belongs to a ``<view>_<hash>_grasps.txt`` file."""
+    file = Path(grasp_file)
+    if not file.name.endswith(_GRASP_SUFFIX):
+        raise DatasetError(f"{file} is not a grasp file (*{_GRASP_SUFFIX})")
+    return file.with_name(file.name[: -len(_GRASP_SUFFIX)] + _GRADES_SUFFIX)
+
+
+def _checked_grade(value: float, where: str) -> float:
+    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise DatasetError(f"{where}: a grasp grade must lie in [0, 1], got {value}")
+    return value
+
+
+def read_grasp_grades(path: str | os.PathLike[str], count: int) -> tuple[float, ...]:
+    """The ``count`` grades of one ``_grades.txt`` file, in the order of its grasp file's lines."""
+    file = Path(path)
+    try:
+        lines = [line.strip() for line in file.read_text(encoding="ascii").splitlines() if line.strip()]
+    except (OSError, UnicodeDecodeError) as err:
+        raise DatasetError(f"cannot read grade file {file}: {err}") from err
+    if len(lines) != count:
+        raise DatasetError(f"{file} has {len(lines)} grades for {count} grasps")
+    grades: list[float] = []
+    for line_number, line in enumerate(lines, start=1):
+        try:
+            value = float(line)
+        except ValueError as err:
+            raise DatasetError(f"{file}:{line_number}: expected a grade, got {line!r}") from err
+        grades.append(_checked_grade(value, f"{file}:{line_number}"))
+    return tuple(grades)
+
+
+def write_grasp_grades(path: str | os.PathLike[str], grades: Iterable[float]) -> None:
+    """Write one grade per line (LF, 4 decimals); every grade must lie in [0, 1]."""
+    file = Path(path)
+    values = [_checked_grade(float(grade), str(file)) for grade in grades]
+    try:
+        file.write_text("".join(f"{value:.{GRADE_DECIMALS}f}\n" for value in values), encoding="ascii")
+    except OSError as err:
+        raise DatasetError(f"cannot write grade file {file}: {err}") from err
 
 
 class JacquardDataset:
@@ -163,11 +216,14 @@ class JacquardDataset:
         depth_m = read_depth_tiff(grasp_file.with_name(sample_id + self._depth_suffix))
         camera = self._camera
         fits = camera is not None and (camera.height, camera.width) == depth_m.shape
+        rectangles = tuple(read_jacquard_grasps(grasp_file))
+        grade_file = grades_path(grasp_file)
         return GraspSample(
             rgb=read_rgb_image(grasp_file.with_name(f"{sample_id}_RGB.png")),
             depth_m=depth_m,
-            rectangles=tuple(read_jacquard_grasps(grasp_file)),
+            rectangles=rectangles,
             object_id=self._object_ids[index],
             sample_id=sample_id,
             intrinsics=camera if fits else None,
+            grades=read_grasp_grades(grade_file, len(rectangles)) if grade_file.is_file() else None,
         )

@@ -39,7 +39,9 @@ class GraspSample:
     ``intrinsics``: the camera of this image (its size must be the image's), None where the dataset does
     not say. ``camera_distance_m``: how far the scene lies from the camera along its axis, given only where
     the depth map cannot tell (Cornell's depths are distances from another origin); None: the median valid
-    depth (:func:`~aegdn_core.preprocess.scene_distance_m`).
+    depth (:func:`~aegdn_core.preprocess.scene_distance_m`). ``grades``: how robust each rectangle is, in
+    [0, 1] and in the order of ``rectangles`` (the share of perturbed physics runs that held); None where the
+    dataset grades nothing, which training reads as 1 for every rectangle.
 
     ``eq=False`` because element-wise array comparison has no single truth value; compare the
     fields explicitly instead.
@@ -52,6 +54,7 @@ class GraspSample:
     sample_id: str
     intrinsics: CameraIntrinsics | None = None
     camera_distance_m: float | None = None
+    grades: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         rgb, depth = self.rgb, self.depth_m
@@ -77,6 +80,15 @@ class GraspSample:
             )
         # A list would make the "frozen" record mutable through its contents.
         object.__setattr__(self, "rectangles", tuple(self.rectangles))
+        if self.grades is not None:
+            grades = tuple(float(grade) for grade in self.grades)
+            if len(grades) != len(self.rectangles):
+                raise DatasetError(
+                    f"sample {self.sample_id!r}: {len(grades)} grades for {len(self.rectangles)} rectangles"
+                )
+            if not all(math.isfinite(grade) and 0.0 <= grade <= 1.0 for grade in grades):
+                raise DatasetError(f"sample {self.sample_id!r}: grades must lie in [0, 1], got {grades}")
+            object.__setattr__(self, "grades", grades)
 
 
 @runtime_checkable

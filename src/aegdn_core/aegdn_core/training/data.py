@@ -194,7 +194,9 @@ class GraspTrainingData(Dataset[TrainingItem]):
     generator seeded by ``(seed, epoch, index)``: the draw depends neither on the worker that loads
     the sample nor on the order of loading, so a run is reproducible with any number of workers.
     Call :meth:`set_epoch` before each epoch's iteration starts (DataLoader workers copy the object
-    when an iteration starts, so do not use persistent workers).
+    when an iteration starts, so do not use persistent workers). ``graded_labels``: a graded sample's
+    rectangles carry their grade into the quality target (:func:`~aegdn_core.targets.make_targets`);
+    False gives every label quality 1, as an ungraded set has.
     """
 
     def __init__(
@@ -207,6 +209,7 @@ class GraspTrainingData(Dataset[TrainingItem]):
         augment: bool = False,
         seed: int = 0,
         zoom_range: tuple[float, float] = DEFAULT_ZOOM_RANGE,
+        graded_labels: bool = True,
     ) -> None:
         if not indices:
             raise DatasetError("a training data set needs at least one sample index")
@@ -223,6 +226,7 @@ class GraspTrainingData(Dataset[TrainingItem]):
         self.augment = augment
         self.seed = seed
         self.zoom_range = zoom_range
+        self.graded_labels = graded_labels
         self.epoch = 0
         self._crop_config = DetectorConfig(crop_size_px=crop_size_px)
 
@@ -271,7 +275,8 @@ class GraspTrainingData(Dataset[TrainingItem]):
         whole = CropResize(x0=0, y0=0, size_px=crop.size_px, output_size=self.input_size)
         inputs = prepare_input(square.rgb, square.depth_m, whole, self.modality)
         rectangles = _rectangles_to_network(square.rectangles, whole)
-        targets = make_targets(rectangles, self.input_size, self.input_size)
+        grades = square.grades if self.graded_labels else None
+        targets = make_targets(rectangles, self.input_size, self.input_size, grades=grades)
         rows = [(r.center_x, r.center_y, r.angle_rad, r.opening_px, r.jaw_px) for r in rectangles]
         return TrainingItem(
             inputs=torch.from_numpy(inputs),

@@ -118,6 +118,8 @@ class TrainConfig:
     maps, averaged over ``distil_symmetry``'s turned copies of each training input, the network also learns
     to give in one pass, at ``distil_weight`` times a smooth-L1 term over the four maps (added to the total):
     a single pass trained this way is rotation-consistent, so the detector need not average four copies.
+    Labels: with ``graded_labels`` the quality target of a graded set's rectangle is its robustness grade
+    (``GraspSample.grades``); without, or on a set without grades, it is 1 on every label.
     """
 
     modality: Modality = "rgbd"
@@ -128,6 +130,7 @@ class TrainConfig:
     giou_weight: float = 1.0
     angle_weight: float = 1.0
     pose_loss_on_grasps_only: bool = False
+    graded_labels: bool = True
     epochs: int = 50
     batch_size: int = 32
     learning_rate: float = 1e-3
@@ -586,6 +589,7 @@ class _Run:
             augment=config.augment,
             seed=config.seed,
             zoom_range=config.zoom_range,
+            graded_labels=config.graded_labels,
         )
         _LOG.info(
             "training on %d samples, testing on %d (%s-wise split)",
