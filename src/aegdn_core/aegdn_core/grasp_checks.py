@@ -7,6 +7,11 @@ checks put the gripper's two finger pads into the image and ask two questions of
   fingertips (a neighbouring object, the rim of a bowl)?
 - **support**: is there anything between the fingers at all, or would they close on bare table?
 
+and, when asked, fits the grasp to what the depth shows: the **opening fit** finds the object's extent along
+the closing line at the fingertips' height, centres the grasp on it and sets the opening to that extent plus
+a clearance, because the network's openings are its weakest output (too narrow closes on the object's top,
+too wide reaches past the gripper's stroke).
+
 Heights are measured from the dominant plane of the scene (:func:`support_plane`), fitted robustly, so a
 tilted table or a camera that is not straight above it changes nothing.
 
@@ -29,7 +34,7 @@ from numpy.typing import NDArray
 
 from aegdn_core.camera import DEFAULT_DEPTH_RADIUS_PX, CameraIntrinsics, robust_depth_m
 from aegdn_core.errors import InputError
-from aegdn_core.grasp import DetectedGrasp
+from aegdn_core.grasp import DetectedGrasp, GraspRectangle
 
 __all__ = [
     "COLLISION_MODES",
@@ -39,9 +44,11 @@ __all__ = [
     "GraspFootprint",
     "GraspVerdict",
     "GripperGeometry",
+    "OpeningFit",
     "SupportPlane",
     "apply_grasp_checks",
     "check_grasp",
+    "fit_opening",
     "grasp_footprint",
     "support_plane",
 ]
@@ -221,6 +228,11 @@ class GraspCheckConfig:
     fingers. A pad pixel collides when it is more than ``clearance_m`` above the fingertips; a pad collides
     when more than ``max_colliding_fraction`` of its valid pixels do. A closing region is supported when at
     least ``min_support_fraction`` of its valid pixels stand more than ``min_object_height_m`` above the table.
+
+    ``fit_opening`` re-centres each grasp on the object's extent along its closing line and opens it to that
+    extent plus ``fit_clearance_m`` each side (:func:`fit_opening`), before the other checks; a grasp whose
+    object is wider than ``max_opening_m`` there is rejected. Gaps up to ``fit_gap_m`` (depth holes, seams)
+    do not end the extent.
     """
 
     collision: CollisionMode = "off"
@@ -230,6 +242,9 @@ class GraspCheckConfig:
     min_object_height_m: float = 0.008
     min_support_fraction: float = 0.05
     max_colliding_fraction: float = 0.02
+    fit_opening: bool = False
+    fit_clearance_m: float = 0.005
+    fit_gap_m: float = 0.004
     gripper: GripperGeometry = field(default_factory=GripperGeometry)
 
     def __post_init__(self) -> None:
@@ -237,8 +252,10 @@ class GraspCheckConfig:
         _require(self.collision in COLLISION_MODES, owner, "collision", f"one of {COLLISION_MODES}", self.collision)
         factor = self.downweight_factor
         _require(math.isfinite(factor) and 0.0 < factor < 1.0, owner, "downweight_factor", "in (0, 1)", factor)
-        _require(isinstance(self.require_support, bool), owner, "require_support", "a bool", self.require_support)
-        for name in ("clearance_m", "min_object_height_m"):
+        for name in ("require_support", "fit_opening"):
+            value = getattr(self, name)
+            _require(isinstance(value, bool), owner, name, "a bool", value)
+        for name in ("clearance_m", "min_object_height_m", "fit_clearance_m", "fit_gap_m"):
             value = getattr(self, name)
             _require(math.isfinite(value) and value >= 0.0, owner, name, "finite and >= 0", value)
         for name in ("min_support_fraction", "max_colliding_fraction"):
@@ -249,7 +266,7 @@ class GraspCheckConfig:
     @property
     def active(self) -> bool:
         """Whether any check is on; when not, :func:`apply_grasp_checks` touches nothing."""
-        return self.collision != "off" or self.require_support
+        return self.collision != "off" or self.require_support or self.fit_opening
 
 
 @dataclass(frozen=True, eq=False)
@@ -352,6 +369,122 @@ class GraspVerdict:
         return "; ".join(part for part in (self.collision_reason, self.support_reason) if part)
 
 
+def _height_image(heights: NDArray[np.floating]) -> NDArray[np.float64]:
+    height_image = np.asarray(heights, dtype=np.float64)
+    if height_image.ndim != 2:
+        raise InputError(f"heights must be [H, W], got shape {list(height_image.shape)}")
+    return height_image
+
+
+def _fingertip_height_m(
+    heights: NDArray[np.float64], grasp: DetectedGrasp, gripper: GripperGeometry, surface_radius_px: int
+) -> float:
+    """Where the fingertips close: ``grasp_depth_offset_m`` below the grasped surface (the median of the valid
+    heights within ``surface_radius_px`` of the centre), never below the table; the table itself where no
+    height is valid there, the most cautious assumption for collisions."""
+    rect = grasp.rectangle
+    column, row = round(rect.center_x), round(rect.center_y)
+    near_centre = heights[
+        max(row - surface_radius_px, 0) : max(row + surface_radius_px + 1, 0),
+        max(column - surface_radius_px, 0) : max(column + surface_radius_px + 1, 0),
+    ]
+    near_centre = near_centre[np.isfinite(near_centre)]
+    surface_m = float(np.median(near_centre)) if near_centre.size else 0.0
+    return max(0.0, surface_m - gripper.grasp_depth_offset_m)
+
+
+@dataclass(frozen=True)
+class OpeningFit:
+    """The object's extent along one grasp's closing line, in pixels along the axis from the grasp's centre.
+
+    ``start_px`` < ``end_px`` bound the contiguous material the fingers would close on. ``too_wide``: that
+    material runs on past the span the gripper can open to (``max_opening_m``), so no opening fits it.
+    """
+
+    start_px: float
+    end_px: float
+    too_wide: bool
+    px_per_m: float
+
+    @property
+    def extent_m(self) -> float:
+        """The material's length along the closing line, metres."""
+        return (self.end_px - self.start_px) / self.px_per_m
+
+
+def fit_opening(
+    grasp: DetectedGrasp,
+    heights: NDArray[np.floating],
+    depth_at_centre_m: float,
+    intrinsics: CameraIntrinsics,
+    config: GraspCheckConfig,
+    *,
+    surface_radius_px: int = DEFAULT_DEPTH_RADIUS_PX,
+) -> OpeningFit | None:
+    """What lies between the fingers of ``grasp``: the run of material along its closing line around its centre.
+
+    The line is sampled every pixel out to ``max_opening_m`` each side of the centre, in a slab as wide as the
+    finger pads; a sample is material when any pixel across the slab stands above the fingertips (and more
+    than ``min_object_height_m`` above the table), which is what a closing pad would touch. The run is the
+    one holding the centre, or the nearest one within ``fit_gap_m``, bridged over gaps up to ``fit_gap_m``.
+    None when there is no material there: nothing to fit (the support check judges such grasps).
+    """
+    _check_centre_depth(depth_at_centre_m)
+    height_image = _height_image(heights)
+    rect = grasp.rectangle
+    gripper = config.gripper
+    px_per_m = intrinsics.fx / depth_at_centre_m
+    threshold_m = max(config.min_object_height_m, _fingertip_height_m(height_image, grasp, gripper, surface_radius_px))
+
+    reach = max(1, math.ceil(gripper.max_opening_m * px_per_m))
+    half_width = max(0, round(gripper.pad_width_m * px_per_m / 2))
+    along = np.arange(-reach, reach + 1, dtype=np.float64)
+    across = np.arange(-half_width, half_width + 1, dtype=np.float64)
+    axis = np.array([math.cos(rect.angle_rad), -math.sin(rect.angle_rad)])
+    xs = rect.center_x + along[:, None] * axis[0] - across[None, :] * axis[1]
+    ys = rect.center_y + along[:, None] * axis[1] + across[None, :] * axis[0]
+    columns, rows = np.rint(xs).astype(np.int64), np.rint(ys).astype(np.int64)
+    inside = (columns >= 0) & (columns < height_image.shape[1]) & (rows >= 0) & (rows < height_image.shape[0])
+    samples = np.full(xs.shape, np.nan)
+    samples[inside] = height_image[rows[inside], columns[inside]]
+    with np.errstate(invalid="ignore"):  # NaN (no depth, off the image) is not material
+        material = (samples > threshold_m).any(axis=1)
+    if not material.any():
+        return None
+
+    gap_px = config.fit_gap_m * px_per_m
+    found = np.flatnonzero(material)
+    # Runs of material, bridged where the hole between two is at most the gap.
+    breaks = np.flatnonzero(np.diff(found) - 1 > gap_px)
+    run_starts = np.concatenate([[found[0]], found[breaks + 1]])
+    run_ends = np.concatenate([found[breaks], [found[-1]]])
+    centre = reach
+    distance = np.maximum(0, np.maximum(run_starts - centre, centre - run_ends))
+    nearest = int(np.argmin(distance))
+    if distance[nearest] > gap_px:
+        return None
+    start, end = int(run_starts[nearest]), int(run_ends[nearest])
+    # +-0.5 px: each sample stands for the pixel around it.
+    start_px, end_px = along[start] - 0.5, along[end] + 0.5
+    too_wide = start == 0 or end == len(along) - 1 or (end_px - start_px) / px_per_m > gripper.max_opening_m
+    return OpeningFit(start_px=start_px, end_px=end_px, too_wide=too_wide, px_per_m=px_per_m)
+
+
+def _fitted_grasp(grasp: DetectedGrasp, fit: OpeningFit, config: GraspCheckConfig) -> DetectedGrasp:
+    """``grasp`` centred on ``fit`` and opened to its extent plus the clearance each side (capped at the stroke)."""
+    rect = grasp.rectangle
+    shift_px = (fit.start_px + fit.end_px) / 2
+    opening_m = min(config.gripper.max_opening_m, fit.extent_m + 2 * config.fit_clearance_m)
+    rectangle = GraspRectangle(
+        center_x=rect.center_x + shift_px * math.cos(rect.angle_rad),
+        center_y=rect.center_y - shift_px * math.sin(rect.angle_rad),
+        angle_rad=rect.angle_rad,
+        opening_px=opening_m * fit.px_per_m,
+        jaw_px=rect.jaw_px,
+    )
+    return DetectedGrasp(rectangle, grasp.quality)
+
+
 def check_grasp(
     grasp: DetectedGrasp,
     heights: NDArray[np.floating],
@@ -368,19 +501,9 @@ def check_grasp(
     valid there, the fingertips are taken down to the table: the most cautious assumption for collisions.
     The verdict does not depend on ``config.collision`` or ``config.require_support``: both checks always run.
     """
-    height_image = np.asarray(heights, dtype=np.float64)
-    if height_image.ndim != 2:
-        raise InputError(f"heights must be [H, W], got shape {list(height_image.shape)}")
+    height_image = _height_image(heights)
     footprint = grasp_footprint(grasp, depth_at_centre_m, intrinsics, config.gripper)
-    rect = grasp.rectangle
-    column, row = round(rect.center_x), round(rect.center_y)
-    near_centre = height_image[
-        max(row - surface_radius_px, 0) : max(row + surface_radius_px + 1, 0),
-        max(column - surface_radius_px, 0) : max(column + surface_radius_px + 1, 0),
-    ]
-    near_centre = near_centre[np.isfinite(near_centre)]
-    surface_m = float(np.median(near_centre)) if near_centre.size else 0.0
-    fingertip_m = max(0.0, surface_m - config.gripper.grasp_depth_offset_m)
+    fingertip_m = _fingertip_height_m(height_image, grasp, config.gripper, surface_radius_px)
     limit_m = fingertip_m + config.clearance_m
 
     worst_fraction, collision_reason = 0.0, ""
@@ -436,6 +559,12 @@ class CheckedGrasp:
     verdict: GraspVerdict | None = None
 
 
+def _recentred_depth(depth: NDArray[np.float64], grasp: DetectedGrasp, former_m: float) -> float:
+    """The robust depth at a fitted grasp's new centre; the former centre's where none is valid there."""
+    depth_m = robust_depth_m(depth, grasp.rectangle.center_x, grasp.rectangle.center_y)
+    return depth_m if math.isfinite(depth_m) and depth_m > 0.0 else former_m
+
+
 def apply_grasp_checks(
     grasps: Sequence[DetectedGrasp],
     depth_m: NDArray[np.floating],
@@ -449,6 +578,7 @@ def apply_grasp_checks(
     :func:`aegdn_core.camera.robust_depth_m`); when None they are read here with the default window.
     A grasp without a finite centre depth is passed through unchecked (the pipeline rejects it itself).
     With ``config`` not active the grasps come back untouched, the same objects, and nothing is fitted.
+    A grasp that ``fit_opening`` moved or resized comes back as a new object; the others as they came.
     """
     if not config.active:
         return tuple(CheckedGrasp(grasp) for grasp in grasps)
@@ -471,6 +601,18 @@ def apply_grasp_checks(
         if not (math.isfinite(centre_depth) and centre_depth > 0.0):
             checked.append(CheckedGrasp(grasp))
             continue
+        if config.fit_opening:
+            fit = fit_opening(grasp, heights, float(centre_depth), intrinsics, config)
+            if fit is not None and fit.too_wide:
+                reason = (
+                    f"the object along the closing line is wider than the gripper opens "
+                    f"({config.gripper.max_opening_m * 1000:.0f} mm)"
+                )
+                checked.append(CheckedGrasp(grasp, rejected=True, reason=reason))
+                continue
+            if fit is not None:
+                grasp = _fitted_grasp(grasp, fit, config)
+                centre_depth = _recentred_depth(depth, grasp, float(centre_depth))
         verdict = check_grasp(grasp, heights, intrinsics, float(centre_depth), config)
         reasons: list[str] = []
         rejected = False

@@ -288,7 +288,7 @@ class GraspPredictor(abc.ABC):
         camera_frame: str,
     ) -> list[GraspCandidate]:
         """The candidates after the pad and support checks: rejected ones lose their pose and say why,
-        down-weighted ones are located with their new quality; usable ones first, best first."""
+        refitted or down-weighted ones are located anew; usable ones first, best first."""
         checked = apply_grasp_checks(
             [c.image for c in candidates], depth_m, intrinsics, self.config.checks, [c.depth_m for c in candidates]
         )
@@ -298,7 +298,7 @@ class GraspPredictor(abc.ABC):
                 result.append(candidate)
             elif verdict.rejected:
                 result.append(GraspCandidate(candidate.image, candidate.depth_m, None, None, verdict.reason))
-            elif verdict.grasp.quality != candidate.image.quality:
+            elif verdict.grasp is not candidate.image:  # refitted or down-weighted: its pose changed
                 result.append(self._locate(verdict.grasp, depth_m, intrinsics, T_base_camera, base_frame, camera_frame))
             else:
                 result.append(candidate)

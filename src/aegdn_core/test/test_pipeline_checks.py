@@ -6,6 +6,7 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 
 from aegdn_core.camera import CameraIntrinsics
 from aegdn_core.grasp import DetectedGrasp, GraspRectangle
@@ -81,3 +82,21 @@ def test_requiring_support_drops_a_grasp_on_the_bare_table() -> None:
     assert FREE in [c.image for c in detection.valid]
     (dropped,) = [c for c in detection.candidates if c.image == EMPTY_TABLE]
     assert "nothing stands between the fingers" in dropped.rejection
+
+
+def test_a_fitted_grasp_is_located_anew_at_its_new_centre_with_its_new_opening() -> None:
+    """A narrow grasp right of the lone box's middle (columns 100 to 139, 4 cm tall) is moved onto it."""
+    off_centre = DetectedGrasp(GraspRectangle(130.0, 240.0, 0.0, 5.0, 20.0), 0.6)
+
+    def located(checks: GraspCheckConfig):
+        (candidate,) = _Fixed((off_centre,), DetectorConfig(checks=checks)).detect(None, _scene(), INTRINSICS).valid
+        return candidate
+
+    before, after = located(GraspCheckConfig()), located(GraspCheckConfig(fit_opening=True))
+    px_per_m = INTRINSICS.fx / BOX_TOP_DEPTH_M
+    assert after.image.rectangle.center_x == pytest.approx(119.5, abs=1.0)
+    assert before.in_camera.T_frame_grasp[0, 3] == pytest.approx((130.0 - INTRINSICS.cx) / px_per_m, abs=0.001)
+    assert after.in_camera.T_frame_grasp[0, 3] == pytest.approx((119.5 - INTRINSICS.cx) / px_per_m, abs=0.001)
+    clearance_m = GraspCheckConfig().fit_clearance_m
+    assert after.in_camera.opening_m == pytest.approx(40 / px_per_m + 2 * clearance_m, abs=0.0015)
+    assert before.in_camera.opening_m == pytest.approx(5 / px_per_m, abs=0.0005)

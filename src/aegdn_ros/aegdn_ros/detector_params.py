@@ -245,6 +245,13 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
         "Reject a grasp with nothing standing above the table (the fitted support plane) between its fingers.",
     ),
     ParameterSpec(
+        "fit_opening",
+        GraspCheckConfig().fit_opening,
+        "Fit each grasp to the depth image before the other checks: centre it on the object's extent along the "
+        "closing line at fingertip height and open it to that extent plus a clearance; reject it where the object "
+        "is wider than the gripper opens.",
+    ),
+    ParameterSpec(
         "sync_slop",
         0.03,
         "Colour and depth images pair up when their stamps differ by at most this many seconds.",
@@ -372,6 +379,7 @@ class DetectorNodeConfig:
     ignore_border_px: int
     collision_check: str
     require_support: bool
+    fit_opening: bool
     sync_slop_s: float
     qos_depth: int
     qos_reliability: str
@@ -429,6 +437,7 @@ class DetectorNodeConfig:
             checks=GraspCheckConfig(
                 collision=self.collision_check,  # type: ignore[arg-type]  # read_choice keeps it to COLLISION_MODES
                 require_support=self.require_support,
+                fit_opening=self.fit_opening,
             ),
         )
 
@@ -549,6 +558,7 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         ignore_border_px=_integer(values, "ignore_border"),
         collision_check=read_choice(values, "collision_check", COLLISION_MODES),
         require_support=read_flag(values, "require_support"),
+        fit_opening=read_flag(values, "fit_opening"),
         sync_slop_s=_number(values, "sync_slop"),
         qos_depth=_integer(values, "qos_depth"),
         qos_reliability=read_choice(values, "qos_reliability", QOS_RELIABILITIES),

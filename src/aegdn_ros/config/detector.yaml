@@ -25,6 +25,7 @@
     ignore_border: 0            # network px along each edge of the quality map where no grasp is taken
     collision_check: "off"      # off | reject | downweight: finger pads tested against the depth image
     require_support: false      # reject grasps with nothing above the table between the fingers
+    fit_opening: false          # centre and open each grasp on the object's extent in the depth image
     # Inputs
     sync_slop: 0.03             # s between paired colour and depth stamps
     qos_depth: 5                # read-only

@@ -92,6 +92,9 @@ def test_the_config_hands_its_detection_settings_to_the_core() -> None:
     assert _config(input_scale="crop").detector_config().input_scale == "crop"
     post = detector_config.postprocess
     assert (post.quality_threshold, post.max_grasps, post.min_peak_distance_px) == (-1.0, 7, 4)
+    checks = _config(collision_check="reject", fit_opening=True).detector_config().checks
+    assert (checks.collision, checks.require_support, checks.fit_opening) == ("reject", False, True)
+    assert not _config().detector_config().checks.active
 
 
 def test_transform_parameters_become_matrices_and_accept_integers() -> None:

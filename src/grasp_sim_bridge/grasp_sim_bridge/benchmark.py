@@ -427,7 +427,8 @@ def _play_rounds(
         for name, command in node_commands(node_options).items():
             children.start(name, command)
         context = Context()
-        rclpy.init(context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        # args=[]: our command line is not ROS arguments; a --detector-param NAME:=VALUE would read as a remap.
+        rclpy.init(args=[], context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
         executor = SingleThreadedExecutor(context=context)
         runner = BenchmarkRunner(options, node_options, children, context)
         executor.add_node(runner)

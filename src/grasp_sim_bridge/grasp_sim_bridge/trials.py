@@ -607,7 +607,8 @@ def _run(options: TrialOptions, children: ChildProcesses, domain_id: int, progre
     for name, command in node_commands(options).items():
         children.start(name, command)
     context = Context()
-    rclpy.init(context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+    # args=[]: our command line is not ROS arguments; a --detector-param NAME:=VALUE would read as a remap.
+    rclpy.init(args=[], context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
     executor = SingleThreadedExecutor(context=context)
     runner = TrialRunner(options, children, context)
     executor.add_node(runner)
