@@ -38,6 +38,7 @@ from aegdn_core.export import (
     export_onnx,
 )
 from aegdn_core.geometry import JACCARD_THRESHOLDS
+from aegdn_core.grasp_checks import COLLISION_MODES, GraspCheckConfig
 from aegdn_core.modality import MODALITIES
 from aegdn_core.pipeline import INPUT_SCALES, Detection, DetectorConfig, GraspDetector, default_weights_path
 from aegdn_core.preprocess import DEPTH_CLIP_M
@@ -395,7 +396,14 @@ def _predict_command(args: argparse.Namespace) -> int:
     if input_scale == "metric" and not all(given):
         _LOG.info("no camera given (--fx --fy --cx --cy): input scale crop instead of metric")
         input_scale = "crop"
-    config = DetectorConfig(crop_size_px=args.crop_size, input_scale=input_scale, symmetry=args.symmetry)
+    checks = GraspCheckConfig(
+        collision=args.collision_check, require_support=args.require_support, fit_opening=args.fit_opening
+    )
+    if checks.active and not all(given):
+        raise ValueError("the grasp checks need the camera: give --fx --fy --cx --cy")
+    config = DetectorConfig(
+        crop_size_px=args.crop_size, input_scale=input_scale, symmetry=args.symmetry, checks=checks
+    )
     detector = GraspDetector.from_checkpoint(args.weights, config, device=str(resolve_device(args.device)))
     detection = detector.detect(rgb, depth, intrinsics)
     background = rgb if rgb is not None else _depth_picture(depth)
@@ -439,7 +447,33 @@ def _add_predict_parser(subparsers: Any) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     _add_symmetry_argument(parser)
     _add_input_scale_argument(parser)
+    _add_grasp_check_arguments(parser)
     parser.set_defaults(handler=_guarded("predict", _predict_command))
+
+
+def _add_grasp_check_arguments(parser: argparse.ArgumentParser) -> None:
+    """The detector node's check parameters, as flags; they need the camera (``--fx --fy --cx --cy``)."""
+    defaults = GraspCheckConfig()
+    parser.add_argument(
+        "--collision-check",
+        choices=COLLISION_MODES,
+        default=defaults.collision,
+        help="test each grasp's finger pads against the depth image: reject or downweight a grasp whose pad would "
+        "land on something taller",
+    )
+    parser.add_argument(
+        "--require-support",
+        action=argparse.BooleanOptionalAction,
+        default=defaults.require_support,
+        help="reject a grasp with nothing standing above the table between its fingers",
+    )
+    parser.add_argument(
+        "--fit-opening",
+        action=argparse.BooleanOptionalAction,
+        default=defaults.fit_opening,
+        help="centre each grasp on the object's extent along its closing line and open it to that extent plus a "
+        "clearance; reject it where the object is wider than the gripper opens",
+    )
 
 
 def _export_command(args: argparse.Namespace) -> int:

@@ -21,7 +21,7 @@ from aegdn_core.checkpoint import save_checkpoint, update_checkpoint_metadata
 from aegdn_core.datasets import GraspSample
 from aegdn_core.grasp import GraspRectangle
 from aegdn_core.model import ModelConfig, build_model
-from aegdn_core.pipeline import INPUT_SCALE_METADATA_KEY, GraspDetector
+from aegdn_core.pipeline import INPUT_SCALE_METADATA_KEY, DetectorConfig, GraspDetector
 from aegdn_core.symmetry import DEFAULT_SYMMETRY
 from aegdn_core.training.data import write_dataset_card, write_jacquard_view
 
@@ -261,6 +261,49 @@ def test_predict_without_intrinsics_reports_pixels_only_and_prints_a_table(
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].endswith(f"picture: {tmp_path / 'p.png'}")
     assert lines[1].startswith("#0  q 0.900")
+
+
+def test_predict_runs_the_grasp_checks_on_the_real_tabletop_frame(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The fake weights' grasps include one on the bare table: the support check rejects it; every flag
+    reaches the detector's checks."""
+    rgb, depth, _, intrinsics = _tabletop(tmp_path)
+    weights = _weights(tmp_path / "w.safetensors", quality=0.9)
+    argv = ["predict", "--rgb", str(rgb), "--depth", str(depth), "--weights", str(weights)]
+    argv += ["--out", str(tmp_path / "p.png"), *_intrinsic_args(intrinsics), "--json"]
+    configs: list[DetectorConfig] = []
+    from_checkpoint = GraspDetector.from_checkpoint
+
+    def recording(path: Path, config: DetectorConfig, **kwargs: Any) -> GraspDetector:
+        configs.append(config)
+        return from_checkpoint(path, config, **kwargs)
+
+    monkeypatch.setattr(GraspDetector, "from_checkpoint", recording)
+
+    def grasps(*flags: str) -> list[dict[str, Any]]:
+        assert _run([*argv, *flags]) == 0
+        return json.loads(capsys.readouterr().out)["grasps"]
+
+    unsupported = "nothing stands between the fingers"
+    plain = grasps()
+    supported = grasps("--require-support")
+    assert not any(unsupported in g["rejection"] for g in plain)
+    rejected = [g for g in supported if unsupported in g["rejection"]]
+    assert rejected
+    assert all(g["camera"] is None for g in rejected)
+    grasps("--fit-opening", "--collision-check", "downweight")
+    assert [(c.checks.collision, c.checks.require_support, c.checks.fit_opening) for c in configs] == [
+        ("off", False, False),
+        ("off", True, False),
+        ("downweight", False, True),
+    ]
+
+
+def test_predict_refuses_grasp_checks_without_a_camera(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    status, err = _predict_error(tmp_path, capsys, ["--fit-opening"])
+    assert status == cli_tasks.EXIT_BAD_SETTING
+    assert "the grasp checks need the camera: give --fx --fy --cx --cy" in err
 
 
 def _flat_frame(tmp_path: Path, depth_name: str = "depth.tiff") -> tuple[Path, Path]:
