@@ -60,6 +60,8 @@ COLLISION_MODES: tuple[str, ...] = get_args(CollisionMode)
 
 _FILL_SHIFT_BITS = 4
 """cv2.fillPoly takes integer vertices; 4 fractional bits keep the footprints' sub-pixel positions."""
+_FIT_STEP_PX = 0.5
+"""The opening fit samples its closing line every half pixel."""
 _MIN_NORMAL_NORM = 1e-12
 """Below this the three sampled points are (nearly) collinear and define no plane."""
 
@@ -111,15 +113,25 @@ def _checked_depth(depth_m: NDArray[np.floating], intrinsics: CameraIntrinsics) 
     return depth
 
 
+def _deprojected(
+    columns: NDArray[np.floating | np.integer],
+    rows: NDArray[np.floating | np.integer],
+    depth_m: NDArray[np.floating],
+    intrinsics: CameraIntrinsics,
+) -> NDArray[np.float64]:
+    """Camera-frame points ``[..., 3]`` of pixels at their depths (pinhole model)."""
+    z = np.asarray(depth_m, dtype=np.float64)
+    return np.stack(
+        [(columns - intrinsics.cx) * z / intrinsics.fx, (rows - intrinsics.cy) * z / intrinsics.fy, z], axis=-1
+    )
+
+
 def _sampled_points(depth: NDArray[np.float64], intrinsics: CameraIntrinsics, stride_px: int) -> NDArray[np.float64]:
     """Valid pixels on a ``stride_px`` grid, deprojected to ``[N, 3]`` camera points."""
     rows, columns = np.mgrid[0 : depth.shape[0] : stride_px, 0 : depth.shape[1] : stride_px]
     z = depth[rows, columns]
     valid = np.isfinite(z) & (z > 0.0)
-    z, rows, columns = z[valid], rows[valid], columns[valid]
-    return np.stack(
-        [(columns - intrinsics.cx) * z / intrinsics.fx, (rows - intrinsics.cy) * z / intrinsics.fy, z], axis=1
-    )
+    return _deprojected(columns[valid], rows[valid], z[valid], intrinsics)
 
 
 def _least_squares_plane(points: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
@@ -231,8 +243,8 @@ class GraspCheckConfig:
 
     ``fit_opening`` re-centres each grasp on the object's extent along its closing line and opens it to that
     extent plus ``fit_clearance_m`` each side (:func:`fit_opening`), before the other checks; a grasp whose
-    object is wider than ``max_opening_m`` there is rejected. Gaps up to ``fit_gap_m`` (depth holes, seams)
-    do not end the extent.
+    object is wider than ``max_opening_m`` even in its top ``fit_pinch_depth_m`` is rejected. Gaps up to
+    ``fit_gap_m`` (depth holes, seams) do not end the extent.
     """
 
     collision: CollisionMode = "off"
@@ -245,6 +257,7 @@ class GraspCheckConfig:
     fit_opening: bool = False
     fit_clearance_m: float = 0.005
     fit_gap_m: float = 0.004
+    fit_pinch_depth_m: float = 0.005
     gripper: GripperGeometry = field(default_factory=GripperGeometry)
 
     def __post_init__(self) -> None:
@@ -255,7 +268,7 @@ class GraspCheckConfig:
         for name in ("require_support", "fit_opening"):
             value = getattr(self, name)
             _require(isinstance(value, bool), owner, name, "a bool", value)
-        for name in ("clearance_m", "min_object_height_m", "fit_clearance_m", "fit_gap_m"):
+        for name in ("clearance_m", "min_object_height_m", "fit_clearance_m", "fit_gap_m", "fit_pinch_depth_m"):
             value = getattr(self, name)
             _require(math.isfinite(value) and value >= 0.0, owner, name, "finite and >= 0", value)
         for name in ("min_support_fraction", "max_colliding_fraction"):
@@ -376,12 +389,9 @@ def _height_image(heights: NDArray[np.floating]) -> NDArray[np.float64]:
     return height_image
 
 
-def _fingertip_height_m(
-    heights: NDArray[np.float64], grasp: DetectedGrasp, gripper: GripperGeometry, surface_radius_px: int
-) -> float:
-    """Where the fingertips close: ``grasp_depth_offset_m`` below the grasped surface (the median of the valid
-    heights within ``surface_radius_px`` of the centre), never below the table; the table itself where no
-    height is valid there, the most cautious assumption for collisions."""
+def _surface_height_m(heights: NDArray[np.float64], grasp: DetectedGrasp, surface_radius_px: int) -> float:
+    """The grasped surface: the median of the valid heights within ``surface_radius_px`` of the centre; the
+    table (0) where none is valid there, the most cautious assumption for collisions."""
     rect = grasp.rectangle
     column, row = round(rect.center_x), round(rect.center_y)
     near_centre = heights[
@@ -389,31 +399,58 @@ def _fingertip_height_m(
         max(column - surface_radius_px, 0) : max(column + surface_radius_px + 1, 0),
     ]
     near_centre = near_centre[np.isfinite(near_centre)]
-    surface_m = float(np.median(near_centre)) if near_centre.size else 0.0
-    return max(0.0, surface_m - gripper.grasp_depth_offset_m)
+    return float(np.median(near_centre)) if near_centre.size else 0.0
+
+
+def _fingertip_height_m(
+    heights: NDArray[np.float64], grasp: DetectedGrasp, gripper: GripperGeometry, surface_radius_px: int
+) -> float:
+    """Where the fingertips close: ``grasp_depth_offset_m`` below the grasped surface, never below the table."""
+    return max(0.0, _surface_height_m(heights, grasp, surface_radius_px) - gripper.grasp_depth_offset_m)
+
+
+def _run_around(material: NDArray[np.bool_], centre: int, gap_steps: float) -> tuple[int, int] | None:
+    """First and last index of the run of ``material`` holding ``centre``, or the nearest run within
+    ``gap_steps`` of it, bridged over holes of up to ``gap_steps``; None when there is none."""
+    found = np.flatnonzero(material)
+    if found.size == 0:
+        return None
+    breaks = np.flatnonzero(np.diff(found) - 1 > gap_steps)
+    run_starts = np.concatenate([[found[0]], found[breaks + 1]])
+    run_ends = np.concatenate([found[breaks], [found[-1]]])
+    distance = np.maximum(0, np.maximum(run_starts - centre, centre - run_ends))
+    nearest = int(np.argmin(distance))
+    if distance[nearest] > gap_steps:
+        return None
+    return int(run_starts[nearest]), int(run_ends[nearest])
 
 
 @dataclass(frozen=True)
 class OpeningFit:
-    """The object's extent along one grasp's closing line, in pixels along the axis from the grasp's centre.
+    """The object's extent along one grasp's closing line, metres from the grasp's centre along the closing
+    direction laid in the table plane.
 
-    ``start_px`` < ``end_px`` bound the contiguous material the fingers would close on. ``too_wide``: that
-    material runs on past the span the gripper can open to (``max_opening_m``), so no opening fits it.
+    ``start_m`` < ``end_m`` bound the contiguous material the fingers would close on, measured on its 3-D points,
+    so a side wall the camera sees obliquely adds nothing. ``too_wide``: no opening of the gripper fits it (the
+    material is wider than ``max_opening_m`` or runs on to the end of the searched line). ``px_per_m``: the
+    image scale at the grasp's centre, to move the grasp in pixels.
     """
 
-    start_px: float
-    end_px: float
+    start_m: float
+    end_m: float
     too_wide: bool
     px_per_m: float
 
     @property
     def extent_m(self) -> float:
         """The material's length along the closing line, metres."""
-        return (self.end_px - self.start_px) / self.px_per_m
+        return self.end_m - self.start_m
 
 
 def fit_opening(
     grasp: DetectedGrasp,
+    depth_m: NDArray[np.floating],
+    plane: SupportPlane,
     heights: NDArray[np.floating],
     depth_at_centre_m: float,
     intrinsics: CameraIntrinsics,
@@ -423,23 +460,32 @@ def fit_opening(
 ) -> OpeningFit | None:
     """What lies between the fingers of ``grasp``: the run of material along its closing line around its centre.
 
-    The line is sampled every pixel out to ``max_opening_m`` each side of the centre, in a slab as wide as the
-    finger pads; a sample is material when any pixel across the slab stands above the fingertips (and more
-    than ``min_object_height_m`` above the table), which is what a closing pad would touch. The run is the
-    one holding the centre, or the nearest one within ``fit_gap_m``, bridged over gaps up to ``fit_gap_m``.
-    None when there is no material there: nothing to fit (the support check judges such grasps).
+    ``heights`` is ``plane.height_map(depth_m, intrinsics)``, passed in because a frame's grasps share it. The
+    line is sampled every pixel out to ``max_opening_m`` each side of the centre, in a slab as wide as the
+    finger pads; a pixel is material when it stands above the fingertips (and more than
+    ``min_object_height_m`` above the table), which is what a closing pad would touch. The run is the one
+    holding the centre, or the nearest one within ``fit_gap_m``, bridged over gaps up to ``fit_gap_m``; its
+    extent is that of its material pixels' 3-D points along the closing direction in the table plane. None
+    when there is no material there: nothing to fit (the support check judges such grasps).
+
+    An object that bulges wider than the stroke below its top (a bottle lying down) is still gripped where it
+    is narrower: it is too wide only when its top ``fit_pinch_depth_m`` is.
     """
     _check_centre_depth(depth_at_centre_m)
+    depth = _checked_depth(depth_m, intrinsics)
     height_image = _height_image(heights)
     rect = grasp.rectangle
     gripper = config.gripper
     px_per_m = intrinsics.fx / depth_at_centre_m
-    threshold_m = max(config.min_object_height_m, _fingertip_height_m(height_image, grasp, gripper, surface_radius_px))
+    surface_m = _surface_height_m(height_image, grasp, surface_radius_px)
+    fingertip_m = max(config.min_object_height_m, surface_m - gripper.grasp_depth_offset_m)
+    pinch_m = max(fingertip_m, surface_m - config.fit_pinch_depth_m)
 
     reach = max(1, math.ceil(gripper.max_opening_m * px_per_m))
     half_width = max(0, round(gripper.pad_width_m * px_per_m / 2))
-    along = np.arange(-reach, reach + 1, dtype=np.float64)
-    across = np.arange(-half_width, half_width + 1, dtype=np.float64)
+    # Half-pixel steps: whole steps from a centre between pixels would round past every other edge pixel.
+    along = np.arange(-2 * reach, 2 * reach + 1, dtype=np.float64) * _FIT_STEP_PX
+    across = np.arange(-2 * half_width, 2 * half_width + 1, dtype=np.float64) * _FIT_STEP_PX
     axis = np.array([math.cos(rect.angle_rad), -math.sin(rect.angle_rad)])
     xs = rect.center_x + along[:, None] * axis[0] - across[None, :] * axis[1]
     ys = rect.center_y + along[:, None] * axis[1] + across[None, :] * axis[0]
@@ -448,32 +494,40 @@ def fit_opening(
     samples = np.full(xs.shape, np.nan)
     samples[inside] = height_image[rows[inside], columns[inside]]
     with np.errstate(invalid="ignore"):  # NaN (no depth, off the image) is not material
-        material = (samples > threshold_m).any(axis=1)
-    if not material.any():
-        return None
+        at_fingertips, at_pinch = samples > fingertip_m, samples > pinch_m
 
-    gap_px = config.fit_gap_m * px_per_m
-    found = np.flatnonzero(material)
-    # Runs of material, bridged where the hole between two is at most the gap.
-    breaks = np.flatnonzero(np.diff(found) - 1 > gap_px)
-    run_starts = np.concatenate([[found[0]], found[breaks + 1]])
-    run_ends = np.concatenate([found[breaks], [found[-1]]])
-    centre = reach
-    distance = np.maximum(0, np.maximum(run_starts - centre, centre - run_ends))
-    nearest = int(np.argmin(distance))
-    if distance[nearest] > gap_px:
+    gap_steps = config.fit_gap_m * px_per_m / _FIT_STEP_PX
+    centre_step = 2 * reach
+    run = _run_around(at_fingertips.any(axis=1), centre_step, gap_steps)
+    if run is None:
         return None
-    start, end = int(run_starts[nearest]), int(run_ends[nearest])
-    # +-0.5 px: each sample stands for the pixel around it.
-    start_px, end_px = along[start] - 0.5, along[end] + 0.5
-    too_wide = start == 0 or end == len(along) - 1 or (end_px - start_px) / px_per_m > gripper.max_opening_m
-    return OpeningFit(start_px=start_px, end_px=end_px, too_wide=too_wide, px_per_m=px_per_m)
+    pinch_run = _run_around(at_pinch.any(axis=1), centre_step, gap_steps) or run
+
+    centre = _deprojected(np.array(rect.center_x), np.array(rect.center_y), np.array(depth_at_centre_m), intrinsics)
+    # The closing direction in 3-D: the image axis at the centre's depth, laid into the table plane.
+    direction = np.array([axis[0] / intrinsics.fx, axis[1] / intrinsics.fy, 0.0])
+    direction -= (direction @ plane.normal) * plane.normal
+    direction /= np.linalg.norm(direction)
+    half_pixel_m = 0.5 / px_per_m  # each sample stands for the pixel around it
+
+    def extent_m(pixels: NDArray[np.bool_], first: int, last: int) -> tuple[float, float]:
+        chosen = np.zeros_like(pixels)
+        chosen[first : last + 1] = pixels[first : last + 1]
+        points = _deprojected(columns[chosen], rows[chosen], depth[rows[chosen], columns[chosen]], intrinsics)
+        along_m = (points - centre) @ direction
+        return float(along_m.min()) - half_pixel_m, float(along_m.max()) + half_pixel_m
+
+    start_m, end_m = extent_m(at_fingertips, *run)
+    pinch_start_m, pinch_end_m = extent_m(at_pinch, *pinch_run)
+    unbounded = pinch_run[0] == 0 or pinch_run[1] == len(along) - 1
+    too_wide = unbounded or pinch_end_m - pinch_start_m > gripper.max_opening_m
+    return OpeningFit(start_m=start_m, end_m=end_m, too_wide=too_wide, px_per_m=px_per_m)
 
 
 def _fitted_grasp(grasp: DetectedGrasp, fit: OpeningFit, config: GraspCheckConfig) -> DetectedGrasp:
     """``grasp`` centred on ``fit`` and opened to its extent plus the clearance each side (capped at the stroke)."""
     rect = grasp.rectangle
-    shift_px = (fit.start_px + fit.end_px) / 2
+    shift_px = (fit.start_m + fit.end_m) / 2 * fit.px_per_m
     opening_m = min(config.gripper.max_opening_m, fit.extent_m + 2 * config.fit_clearance_m)
     rectangle = GraspRectangle(
         center_x=rect.center_x + shift_px * math.cos(rect.angle_rad),
@@ -602,7 +656,7 @@ def apply_grasp_checks(
             checked.append(CheckedGrasp(grasp))
             continue
         if config.fit_opening:
-            fit = fit_opening(grasp, heights, float(centre_depth), intrinsics, config)
+            fit = fit_opening(grasp, depth, plane, heights, float(centre_depth), intrinsics, config)
             if fit is not None and fit.too_wide:
                 reason = (
                     f"the object along the closing line is wider than the gripper opens "

@@ -74,6 +74,29 @@ def test_an_object_wider_than_the_stroke_along_the_closing_line_rejects_the_gras
     assert "wider than the gripper opens (80 mm)" in result.reason
 
 
+def test_a_bottle_lying_down_wider_than_the_stroke_below_its_top_is_gripped_nearer_the_top() -> None:
+    """An elliptic body 95 mm across and 58 mm tall (a mustard bottle on its side): 90 mm wide where the
+    fingertips close, 20 mm below its top, but 53 mm wide 5 mm below it, where the pads hold it."""
+    depth = np.full((INTRINSICS.height, INTRINSICS.width), TABLE_DEPTH_M)
+    half_width_m, half_height_m = 0.0475, 0.029
+    for column in range(INTRINSICS.width):
+        x_m = (column - CENTRE[0]) / PX_PER_M_AT_TOP
+        if abs(x_m) < half_width_m:
+            height_m = half_height_m * (1.0 + math.sqrt(1.0 - (x_m / half_width_m) ** 2))
+            depth[CENTRE[1] - 60 : CENTRE[1] + 60, column] = TABLE_DEPTH_M - height_m
+    grasp = grasp_at(CENTRE[0], opening_m=0.03)
+    result = fitted(depth, grasp)
+    top_depth_m = TABLE_DEPTH_M - 2 * half_height_m
+    assert not result.rejected
+    assert result.grasp.rectangle.opening_px * top_depth_m / INTRINSICS.fx == pytest.approx(0.08, abs=0.001)
+    plane = support_plane(depth, INTRINSICS)
+    fit = fit_opening(grasp, depth, plane, plane.height_map(depth, INTRINSICS), top_depth_m, INTRINSICS, FIT)
+    assert fit is not None
+    assert fit.extent_m > 0.085
+    narrow = GraspCheckConfig(fit_opening=True, fit_pinch_depth_m=0.02)  # the pads meet it at the fingertips
+    assert fitted(depth, grasp, narrow).rejected
+
+
 def test_the_same_box_is_fitted_across_its_narrow_side() -> None:
     """The closing axis is (cos a, -sin a) on screen: at a quarter turn it runs along image y, 5 cm of box."""
     result = fitted(box_scene(0.10, depth_extent_m=0.05), grasp_at(CENTRE[0], opening_m=0.02, angle_rad=math.pi / 2))
@@ -96,6 +119,39 @@ def test_material_below_the_fingertips_is_not_part_of_the_extent() -> None:
     raise_box(depth, 0.03, 0.05, offset_m=0.0, height_m=BOX_HEIGHT_M)
     result = fitted(depth, grasp_at(CENTRE[0], opening_m=0.06))
     assert result.grasp.rectangle.opening_px / PX_PER_M_AT_TOP == pytest.approx(0.03 + 2 * CLEARANCE_M, abs=0.0015)
+
+
+def oblique_box_scene(left_m: float, right_m: float) -> np.ndarray:
+    """A box long along y, spanning camera x from ``left_m`` to ``right_m`` (> 0), rendered by casting each
+    column's ray: the camera sees its top and, from the side, its left wall."""
+    depth = np.full((INTRINSICS.height, INTRINSICS.width), TABLE_DEPTH_M)
+    top_depth_m = TABLE_DEPTH_M - BOX_HEIGHT_M
+    for column in range(INTRINSICS.width):
+        slope = (column - INTRINSICS.cx) / INTRINSICS.fx
+        if slope <= 0.0:
+            continue
+        if left_m <= slope * top_depth_m <= right_m:
+            hit_m = top_depth_m
+        elif slope * top_depth_m < left_m <= slope * TABLE_DEPTH_M:
+            hit_m = left_m / slope  # on the wall facing the camera
+        else:
+            continue
+        depth[CENTRE[1] - 30 : CENTRE[1] + 30, column] = hit_m
+    return depth
+
+
+def test_a_wall_seen_from_the_side_does_not_widen_the_extent() -> None:
+    """The wall's pixels lie 8 mm of image (at the top's scale) left of the top; their points lie under its edge."""
+    left_m, right_m = 0.20, 0.24
+    depth = oblique_box_scene(left_m, right_m)
+    top_depth_m = TABLE_DEPTH_M - BOX_HEIGHT_M
+    centre_x = INTRINSICS.cx + (left_m + right_m) / 2 * INTRINSICS.fx / top_depth_m
+    plane = support_plane(depth, INTRINSICS)
+    heights = plane.height_map(depth, INTRINSICS)
+    fit = fit_opening(grasp_at(centre_x, 0.02), depth, plane, heights, top_depth_m, INTRINSICS, FIT)
+    assert fit is not None
+    assert fit.extent_m == pytest.approx(right_m - left_m, abs=0.0015)
+    assert (fit.start_m + fit.end_m) / 2 == pytest.approx(0.0, abs=0.001)
 
 
 def test_a_grasp_with_nothing_between_its_fingers_is_left_as_it_came() -> None:
@@ -134,14 +190,15 @@ def test_any_box_narrower_than_the_stroke_is_spanned_from_any_point_on_it(
 
 def test_fit_opening_alone_reports_the_extent_in_metres() -> None:
     depth = box_scene(0.05)
-    heights = support_plane(depth, INTRINSICS).height_map(depth, INTRINSICS)
-    fit = fit_opening(grasp_at(CENTRE[0], 0.02), heights, BOX_TOP_DEPTH_M, INTRINSICS, FIT)
+    plane = support_plane(depth, INTRINSICS)
+    heights = plane.height_map(depth, INTRINSICS)
+    fit = fit_opening(grasp_at(CENTRE[0], 0.02), depth, plane, heights, BOX_TOP_DEPTH_M, INTRINSICS, FIT)
     assert fit is not None
     assert not fit.too_wide
     assert fit.extent_m == pytest.approx(0.05, abs=0.0015)
 
 
-@pytest.mark.parametrize("name", ["fit_clearance_m", "fit_gap_m"])
+@pytest.mark.parametrize("name", ["fit_clearance_m", "fit_gap_m", "fit_pinch_depth_m"])
 def test_bad_fit_settings_name_the_field(name: str) -> None:
     with pytest.raises(InputError, match=rf"GraspCheckConfig\.{name} must be"):
         GraspCheckConfig(**{name: -0.001})  # type: ignore[arg-type]
