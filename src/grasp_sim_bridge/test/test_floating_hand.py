@@ -14,11 +14,13 @@ from grasp_sim_bridge.floating_hand import (
     FINGERTIP_BEYOND_GRASP_M,
     FloatingHand,
     FloatingHandConfig,
+    ObjectPhysics,
     PlacedObject,
     floating_hand_urdf,
     placed_objects,
 )
 from grasp_sim_bridge.frames import top_down_grasp_pose
+from grasp_sim_bridge.grading import Perturbation, perturbed_pose
 from grasp_sim_bridge.objects import object_by_name
 
 CUBE_SIDE_M = 0.05
@@ -108,3 +110,17 @@ def test_placed_objects_need_one_spec_per_body() -> None:
 def test_invalid_motion_budget_is_refused_with_every_reason() -> None:
     with pytest.raises(InputError, match=r"approach_speed_m_s must be positive.*solver_iterations"):
         FloatingHandConfig(approach_speed_m_s=0.0, solver_iterations=0)
+
+
+def test_a_slippery_heavy_cube_slips_where_the_world_as_simulated_holds_it(hand: FloatingHand) -> None:
+    grasp = _grasp_at(*CUBE_XY_M, CUBE_SIDE_M - GRASP_BELOW_TOP_M)
+    assert hand.try_grasp(grasp, OPENING_M, 0).success
+    assert not hand.try_grasp(grasp, OPENING_M, 0, ObjectPhysics(friction_scale=0.02, mass_scale=5.0)).success
+    # The changed physics lasted one trial only.
+    assert hand.try_grasp(grasp, OPENING_M, 0).success
+
+
+def test_a_grasp_nudged_off_the_cube_misses_it(hand: FloatingHand) -> None:
+    grasp = _grasp_at(*CUBE_XY_M, CUBE_SIDE_M - GRASP_BELOW_TOP_M)
+    aside = Perturbation((0.0, 0.08, 0.0), 0.0, ObjectPhysics())
+    assert not hand.try_grasp(perturbed_pose(grasp, aside), OPENING_M, 0).success

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,43 +11,15 @@ import pytest
 
 from aegdn_core.datasets.jacquard import JacquardDataset, grades_path, read_grasp_grades
 from aegdn_core.errors import InputError
-from grasp_sim_bridge.config import SimConfig
 from grasp_sim_bridge.dataset_gen import GeneratorConfig, SceneGenerator
-from grasp_sim_bridge.floating_hand import FloatingHand, FloatingHandConfig, ObjectPhysics, PlacedObject
+from grasp_sim_bridge.floating_hand import ObjectPhysics
 from grasp_sim_bridge.frames import top_down_grasp_pose
 from grasp_sim_bridge.grading import GradingConfig, Perturbation, draw_perturbations, perturbed_pose
 from grasp_sim_bridge.labelling import LabelConfig
-from grasp_sim_bridge.objects import object_by_name
 
-CUBE_SIDE_M = 0.05
-CUBE_XY_M = (0.5, 0.0)
-OPENING_M = 0.07
-GRASP_Z_M = CUBE_SIDE_M - 0.015
 SCENE = GeneratorConfig(
     scenes=1, seed=7, pile_fraction=1.0, label=LabelConfig(centres_per_object=2, max_trials_per_scene=4)
 )
-
-
-@pytest.fixture(scope="module")
-def hand() -> Iterator[FloatingHand]:
-    with FloatingHand(SimConfig(renderer="tiny"), FloatingHandConfig()) as floating:
-        cube = PlacedObject(object_by_name("cube_small"), (*CUBE_XY_M, CUBE_SIDE_M / 2), (0.0, 0.0, 0.0, 1.0))
-        floating.load_scene([cube])
-        yield floating
-
-
-def test_a_slippery_heavy_cube_slips_where_the_world_as_simulated_holds_it(hand: FloatingHand) -> None:
-    grasp = top_down_grasp_pose((*CUBE_XY_M, GRASP_Z_M), 0.0)
-    assert hand.try_grasp(grasp, OPENING_M, 0).success
-    assert not hand.try_grasp(grasp, OPENING_M, 0, ObjectPhysics(friction_scale=0.02, mass_scale=5.0)).success
-    # The changed physics lasted one trial only.
-    assert hand.try_grasp(grasp, OPENING_M, 0).success
-
-
-def test_a_grasp_nudged_off_the_cube_misses_it(hand: FloatingHand) -> None:
-    grasp = top_down_grasp_pose((*CUBE_XY_M, GRASP_Z_M), 0.0)
-    aside = Perturbation((0.0, 0.08, 0.0), 0.0, ObjectPhysics())
-    assert not hand.try_grasp(perturbed_pose(grasp, aside), OPENING_M, 0).success
 
 
 def test_the_nudge_is_taken_in_the_grasp_frame_and_turns_about_the_approach() -> None:
