@@ -244,7 +244,10 @@ class GraspCheckConfig:
     ``fit_opening`` re-centres each grasp on the object's extent along its closing line and opens it to that
     extent plus ``fit_clearance_m`` each side (:func:`fit_opening`), before the other checks; a grasp whose
     object is wider than ``max_opening_m`` even in its top ``fit_pinch_depth_m`` is rejected. Gaps up to
-    ``fit_gap_m`` (depth holes, seams) do not end the extent.
+    ``fit_gap_m`` (depth holes, seams) do not end the extent. With ``fit_turn_max_deg`` above 0 the fit also
+    tries the closing axis turned by multiples of ``fit_turn_step_deg`` up to that angle, each way, and takes
+    the turn across which the object is narrowest, when it is narrower by more than ``fit_turn_min_gain_m``
+    than every smaller turn that fits.
     """
 
     collision: CollisionMode = "off"
@@ -258,6 +261,9 @@ class GraspCheckConfig:
     fit_clearance_m: float = 0.005
     fit_gap_m: float = 0.004
     fit_pinch_depth_m: float = 0.005
+    fit_turn_max_deg: float = 0.0
+    fit_turn_step_deg: float = 15.0
+    fit_turn_min_gain_m: float = 0.005
     gripper: GripperGeometry = field(default_factory=GripperGeometry)
 
     def __post_init__(self) -> None:
@@ -268,7 +274,11 @@ class GraspCheckConfig:
         for name in ("require_support", "fit_opening"):
             value = getattr(self, name)
             _require(isinstance(value, bool), owner, name, "a bool", value)
-        for name in ("clearance_m", "min_object_height_m", "fit_clearance_m", "fit_gap_m", "fit_pinch_depth_m"):
+        step = self.fit_turn_step_deg
+        _require(math.isfinite(step) and step > 0.0, owner, "fit_turn_step_deg", "finite and positive", step)
+        _require(0.0 <= self.fit_turn_max_deg <= 90.0, owner, "fit_turn_max_deg", "in [0, 90]", self.fit_turn_max_deg)
+        names = ("clearance_m", "min_object_height_m", "fit_clearance_m", "fit_gap_m", "fit_pinch_depth_m")
+        for name in (*names, "fit_turn_min_gain_m"):
             value = getattr(self, name)
             _require(math.isfinite(value) and value >= 0.0, owner, name, "finite and >= 0", value)
         for name in ("min_support_fraction", "max_colliding_fraction"):
@@ -613,6 +623,44 @@ class CheckedGrasp:
     verdict: GraspVerdict | None = None
 
 
+def _turned(grasp: DetectedGrasp, turn_deg: float) -> DetectedGrasp:
+    rect = grasp.rectangle
+    rectangle = GraspRectangle(
+        rect.center_x, rect.center_y, rect.angle_rad + math.radians(turn_deg), rect.opening_px, rect.jaw_px
+    )
+    return DetectedGrasp(rectangle, grasp.quality)
+
+
+def _fitted_to_depth(
+    grasp: DetectedGrasp,
+    depth: NDArray[np.float64],
+    plane: SupportPlane,
+    heights: NDArray[np.float64],
+    centre_depth_m: float,
+    intrinsics: CameraIntrinsics,
+    config: GraspCheckConfig,
+) -> DetectedGrasp | None:
+    """``grasp`` fitted by :func:`fit_opening`, turned by up to ``fit_turn_max_deg`` where the object is narrower
+    by ``fit_turn_min_gain_m`` there; the same object when there is nothing to fit, None when nothing fits."""
+    steps = int(config.fit_turn_max_deg // config.fit_turn_step_deg) if config.fit_turn_max_deg > 0 else 0
+    turns = [0.0] + [sign * k * config.fit_turn_step_deg for k in range(1, steps + 1) for sign in (1.0, -1.0)]
+    best: tuple[DetectedGrasp, OpeningFit] | None = None
+    for turn_deg in turns:  # nearest turns first: a farther one must be clearly narrower to win
+        turned = _turned(grasp, turn_deg) if turn_deg else grasp
+        fit = fit_opening(turned, depth, plane, heights, centre_depth_m, intrinsics, config)
+        if fit is None:
+            if turn_deg == 0.0:
+                return grasp  # nothing between the fingers: the support check's case, not the fit's
+            continue
+        if fit.too_wide:
+            continue
+        if best is None or fit.extent_m < best[1].extent_m - config.fit_turn_min_gain_m:
+            best = (turned, fit)
+    if best is None:
+        return None
+    return _fitted_grasp(best[0], best[1], config)
+
+
 def _recentred_depth(depth: NDArray[np.float64], grasp: DetectedGrasp, former_m: float) -> float:
     """The robust depth at a fitted grasp's new centre; the former centre's where none is valid there."""
     depth_m = robust_depth_m(depth, grasp.rectangle.center_x, grasp.rectangle.center_y)
@@ -656,16 +704,16 @@ def apply_grasp_checks(
             checked.append(CheckedGrasp(grasp))
             continue
         if config.fit_opening:
-            fit = fit_opening(grasp, depth, plane, heights, float(centre_depth), intrinsics, config)
-            if fit is not None and fit.too_wide:
+            fitted = _fitted_to_depth(grasp, depth, plane, heights, float(centre_depth), intrinsics, config)
+            if fitted is None:
                 reason = (
                     f"the object along the closing line is wider than the gripper opens "
                     f"({config.gripper.max_opening_m * 1000:.0f} mm)"
                 )
                 checked.append(CheckedGrasp(grasp, rejected=True, reason=reason))
                 continue
-            if fit is not None:
-                grasp = _fitted_grasp(grasp, fit, config)
+            if fitted is not grasp:
+                grasp = fitted
                 centre_depth = _recentred_depth(depth, grasp, float(centre_depth))
         verdict = check_grasp(grasp, heights, intrinsics, float(centre_depth), config)
         reasons: list[str] = []

@@ -207,3 +207,43 @@ def test_bad_fit_settings_name_the_field(name: str) -> None:
 def test_fit_opening_must_be_a_bool() -> None:
     with pytest.raises(InputError, match=r"GraspCheckConfig\.fit_opening must be a bool"):
         GraspCheckConfig(fit_opening="yes")  # type: ignore[arg-type]
+
+
+def test_the_fit_turns_an_oblique_grasp_across_the_narrow_side_of_a_long_box() -> None:
+    """A box 10 cm along x and 4 cm along y; closing at 60 degrees it measures 4 / sin 60 = 46 mm, at 90
+    degrees (a turn of 30) 40 mm."""
+    depth = box_scene(0.10, depth_extent_m=0.04)
+    oblique = grasp_at(CENTRE[0], opening_m=0.02, angle_rad=math.radians(60.0))
+    kept = fitted(depth, oblique).grasp.rectangle
+    assert math.degrees(kept.angle_rad) == pytest.approx(60.0)
+    turned = fitted(depth, oblique, GraspCheckConfig(fit_opening=True, fit_turn_max_deg=45.0)).grasp.rectangle
+    assert math.degrees(turned.angle_rad) == pytest.approx(90.0)
+    assert turned.opening_px / PX_PER_M_AT_TOP == pytest.approx(0.04 + 2 * CLEARANCE_M, abs=0.0015)
+
+
+def test_a_grasp_along_a_box_too_long_to_grip_is_turned_instead_of_rejected() -> None:
+    along = grasp_at(CENTRE[0], opening_m=0.05)
+    depth = box_scene(0.10, depth_extent_m=0.04)
+    assert fitted(depth, along).rejected
+    result = fitted(depth, along, GraspCheckConfig(fit_opening=True, fit_turn_max_deg=90.0))
+    assert not result.rejected
+    assert abs(math.degrees(result.grasp.rectangle.angle_rad)) == pytest.approx(90.0)
+
+
+def test_a_turn_that_gains_less_than_the_minimum_keeps_the_predicted_angle() -> None:
+    """Across a round can every direction is as narrow: no turn wins."""
+    depth = np.full((INTRINSICS.height, INTRINSICS.width), TABLE_DEPTH_M)
+    rows, columns = np.indices(depth.shape)
+    depth[np.hypot(rows - CENTRE[1], columns - CENTRE[0]) <= px(0.03)] = BOX_TOP_DEPTH_M
+    grasp = grasp_at(CENTRE[0], opening_m=0.02, angle_rad=math.radians(20.0))
+    rect = fitted(depth, grasp, GraspCheckConfig(fit_opening=True, fit_turn_max_deg=90.0)).grasp.rectangle
+    assert math.degrees(rect.angle_rad) == pytest.approx(20.0)
+
+
+@pytest.mark.parametrize(
+    ("values", "name"),
+    [({"fit_turn_max_deg": 91.0}, "fit_turn_max_deg"), ({"fit_turn_step_deg": 0.0}, "fit_turn_step_deg")],
+)
+def test_bad_turn_settings_name_the_field(values: dict[str, float], name: str) -> None:
+    with pytest.raises(InputError, match=rf"GraspCheckConfig\.{name} must be"):
+        GraspCheckConfig(**values)  # type: ignore[arg-type]

@@ -98,6 +98,11 @@ class ParameterSpec:
     """Accept integers where floats are meant (a pose written ``[0, 0, 1, 0, 0, 0, 1]``)."""
 
 
+NODE_FITS_OPENINGS = True
+"""The node fits each grasp's opening to the depth image unless told not to; the core's pipeline does not, so
+``aegdn evaluate`` and the paper-faithful runs score the network's own rectangles. Measured on the YCB benchmark
+(docs/opening_fit): AE-GDN isolated 61.5 -> 83.0 %, packed 51.4 -> 52.2 %, pile 45.5 -> 53.3 %."""
+
 PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
         "model",
@@ -246,10 +251,18 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ),
     ParameterSpec(
         "fit_opening",
-        GraspCheckConfig().fit_opening,
+        NODE_FITS_OPENINGS,
         "Fit each grasp to the depth image before the other checks: centre it on the object's extent along the "
         "closing line at fingertip height and open it to that extent plus a clearance; reject it where the object "
         "is wider than the gripper opens.",
+    ),
+    ParameterSpec(
+        "fit_max_turn",
+        GraspCheckConfig().fit_turn_max_deg,
+        "With fit_opening: also try the closing axis turned by up to this many degrees each way (in 15 degree "
+        "steps) and take the turn across which the object is narrowest, when it is at least 5 mm narrower; 0 keeps "
+        "the predicted angle.",
+        float_range=(0.0, 90.0),
     ),
     ParameterSpec(
         "sync_slop",
@@ -380,6 +393,7 @@ class DetectorNodeConfig:
     collision_check: str
     require_support: bool
     fit_opening: bool
+    fit_max_turn_deg: float
     sync_slop_s: float
     qos_depth: int
     qos_reliability: str
@@ -438,6 +452,7 @@ class DetectorNodeConfig:
                 collision=self.collision_check,  # type: ignore[arg-type]  # read_choice keeps it to COLLISION_MODES
                 require_support=self.require_support,
                 fit_opening=self.fit_opening,
+                fit_turn_max_deg=self.fit_max_turn_deg,
             ),
         )
 
@@ -559,6 +574,7 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         collision_check=read_choice(values, "collision_check", COLLISION_MODES),
         require_support=read_flag(values, "require_support"),
         fit_opening=read_flag(values, "fit_opening"),
+        fit_max_turn_deg=_number(values, "fit_max_turn"),
         sync_slop_s=_number(values, "sync_slop"),
         qos_depth=_integer(values, "qos_depth"),
         qos_reliability=read_choice(values, "qos_reliability", QOS_RELIABILITIES),

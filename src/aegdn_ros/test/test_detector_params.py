@@ -92,9 +92,11 @@ def test_the_config_hands_its_detection_settings_to_the_core() -> None:
     assert _config(input_scale="crop").detector_config().input_scale == "crop"
     post = detector_config.postprocess
     assert (post.quality_threshold, post.max_grasps, post.min_peak_distance_px) == (-1.0, 7, 4)
-    checks = _config(collision_check="reject", fit_opening=True).detector_config().checks
-    assert (checks.collision, checks.require_support, checks.fit_opening) == ("reject", False, True)
-    assert not _config().detector_config().checks.active
+    checks = _config(collision_check="reject", fit_opening=False, fit_max_turn=30).detector_config().checks
+    assert (checks.collision, checks.require_support, checks.fit_opening) == ("reject", False, False)
+    assert checks.fit_turn_max_deg == 30.0
+    node_default = _config().detector_config().checks
+    assert (node_default.collision, node_default.fit_opening, node_default.fit_turn_max_deg) == ("off", True, 0.0)
 
 
 def test_transform_parameters_become_matrices_and_accept_integers() -> None:

@@ -63,9 +63,10 @@ def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _scene(index: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(index)
     depth = np.full((HEIGHT, WIDTH), 0.6, dtype=np.float32)
-    depth[40:80, 60 + index : 100 + index] = 0.55  # a box, moving a little from frame to frame
+    # A box 15 cm long and 5 cm wide at this camera's scale (the gripper opens 8 cm), moving a little each frame.
+    depth[40:80, 60 + index : 75 + index] = 0.55
     rgb = np.clip(rng.normal(120, 40, (HEIGHT, WIDTH, 3)), 0, 255).astype(np.uint8)
-    rgb[40:80, 60 + index : 100 + index] = (200, 30, 30)
+    rgb[40:80, 60 + index : 75 + index] = (200, 30, 30)
     return rgb, depth
 
 
