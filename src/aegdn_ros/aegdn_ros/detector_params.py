@@ -99,9 +99,11 @@ class ParameterSpec:
 
 
 NODE_FITS_OPENINGS = True
-"""The node fits each grasp's opening to the depth image unless told not to; the core's pipeline does not, so
-``aegdn evaluate`` and the paper-faithful runs score the network's own rectangles. Measured on the YCB benchmark
-(docs/opening_fit): AE-GDN isolated 61.5 -> 83.0 %, packed 51.4 -> 52.2 %, pile 45.5 -> 53.3 %."""
+NODE_FIT_MAX_TURN_DEG = 45.0
+"""The node fits each grasp to the depth image (opening, and a turn of up to 45 degrees) unless told not to; the
+core's pipeline does not, so ``aegdn evaluate`` and the paper-faithful runs score the network's own rectangles.
+Measured on the YCB benchmark (docs/opening_fit), AE-GDN isolated / packed / pile: 61.5 / 51.4 / 45.5 % without,
+83.0 / 52.2 / 53.3 % with the opening fit, 86.7 / 66.7 / 63.2 % with the turn as well."""
 
 PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
@@ -258,7 +260,7 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ),
     ParameterSpec(
         "fit_max_turn",
-        GraspCheckConfig().fit_turn_max_deg,
+        NODE_FIT_MAX_TURN_DEG,
         "With fit_opening: also try the closing axis turned by up to this many degrees each way (in 15 degree "
         "steps) and take the turn across which the object is narrowest, when it is at least 5 mm narrower; 0 keeps "
         "the predicted angle.",

@@ -96,7 +96,7 @@ def test_the_config_hands_its_detection_settings_to_the_core() -> None:
     assert (checks.collision, checks.require_support, checks.fit_opening) == ("reject", False, False)
     assert checks.fit_turn_max_deg == 30.0
     node_default = _config().detector_config().checks
-    assert (node_default.collision, node_default.fit_opening, node_default.fit_turn_max_deg) == ("off", True, 0.0)
+    assert (node_default.collision, node_default.fit_opening, node_default.fit_turn_max_deg) == ("off", True, 45.0)
 
 
 def test_transform_parameters_become_matrices_and_accept_integers() -> None:
