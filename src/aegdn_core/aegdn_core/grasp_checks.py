@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, get_args
 
 import cv2
@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 
 from aegdn_core.camera import DEFAULT_DEPTH_RADIUS_PX, CameraIntrinsics, robust_depth_m
 from aegdn_core.errors import InputError
-from aegdn_core.grasp import DetectedGrasp, GraspRectangle
+from aegdn_core.grasp import DetectedGrasp
 
 __all__ = [
     "COLLISION_MODES",
@@ -471,7 +471,7 @@ def fit_opening(
     """What lies between the fingers of ``grasp``: the run of material along its closing line around its centre.
 
     ``heights`` is ``plane.height_map(depth_m, intrinsics)``, passed in because a frame's grasps share it. The
-    line is sampled every pixel out to ``max_opening_m`` each side of the centre, in a slab as wide as the
+    line is sampled every half pixel out to ``max_opening_m`` each side of the centre, in a slab as wide as the
     finger pads; a pixel is material when it stands above the fingertips (and more than
     ``min_object_height_m`` above the table), which is what a closing pad would touch. The run is the one
     holding the centre, or the nearest one within ``fit_gap_m``, bridged over gaps up to ``fit_gap_m``; its
@@ -539,12 +539,11 @@ def _fitted_grasp(grasp: DetectedGrasp, fit: OpeningFit, config: GraspCheckConfi
     rect = grasp.rectangle
     shift_px = (fit.start_m + fit.end_m) / 2 * fit.px_per_m
     opening_m = min(config.gripper.max_opening_m, fit.extent_m + 2 * config.fit_clearance_m)
-    rectangle = GraspRectangle(
+    rectangle = replace(
+        rect,
         center_x=rect.center_x + shift_px * math.cos(rect.angle_rad),
         center_y=rect.center_y - shift_px * math.sin(rect.angle_rad),
-        angle_rad=rect.angle_rad,
         opening_px=opening_m * fit.px_per_m,
-        jaw_px=rect.jaw_px,
     )
     return DetectedGrasp(rectangle, grasp.quality)
 
@@ -625,10 +624,7 @@ class CheckedGrasp:
 
 def _turned(grasp: DetectedGrasp, turn_deg: float) -> DetectedGrasp:
     rect = grasp.rectangle
-    rectangle = GraspRectangle(
-        rect.center_x, rect.center_y, rect.angle_rad + math.radians(turn_deg), rect.opening_px, rect.jaw_px
-    )
-    return DetectedGrasp(rectangle, grasp.quality)
+    return DetectedGrasp(replace(rect, angle_rad=rect.angle_rad + math.radians(turn_deg)), grasp.quality)
 
 
 def _fitted_to_depth(
