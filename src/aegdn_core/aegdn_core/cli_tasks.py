@@ -11,6 +11,7 @@ missing or the exported file does not compute what eager fp32 computes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -28,7 +29,14 @@ from aegdn_core.camera import CameraIntrinsics, xyz_quat_from_matrix
 from aegdn_core.datasets import read_depth_tiff, read_rgb_image
 from aegdn_core.datasets.jacquard import JacquardDepth
 from aegdn_core.errors import AegdnError, CheckpointError, InputError
-from aegdn_core.evaluation import EvaluationResult, evaluate, evaluate_predictor, save_prediction_grid, threshold_key
+from aegdn_core.evaluation import (
+    EvaluationResult,
+    evaluate,
+    evaluate_checked,
+    evaluate_predictor,
+    save_prediction_grid,
+    threshold_key,
+)
 from aegdn_core.export import (
     EXPORT_FORMATS,
     ExportCheckError,
@@ -41,6 +49,7 @@ from aegdn_core.geometry import JACCARD_THRESHOLDS
 from aegdn_core.grasp_checks import COLLISION_MODES, GraspCheckConfig
 from aegdn_core.modality import MODALITIES
 from aegdn_core.pipeline import INPUT_SCALES, Detection, DetectorConfig, GraspDetector, default_weights_path
+from aegdn_core.predictors import make_predictor
 from aegdn_core.preprocess import DEPTH_CLIP_M
 from aegdn_core.symmetry import DEFAULT_SYMMETRY, SYMMETRY_SETS
 from aegdn_core.training.data import DATASET_KINDS, SPLIT_KINDS, open_dataset, split_indices
@@ -216,7 +225,8 @@ def _add_train_parser(subparsers: Any) -> None:
 
 
 def _print_table(result: EvaluationResult) -> None:
-    _write(f"images  {result.images}")
+    without_grasp = sum(record.prediction is None for record in result.records)
+    _write(f"images  {result.images}" + (f"  ({without_grasp} without a usable grasp)" if without_grasp else ""))
     _write("jaccard  correct  accuracy")
     for threshold, correct, accuracy in zip(result.thresholds, result.correct, result.accuracy, strict=True):
         _write(f"{threshold_key(threshold):<7}  {correct:>7}  {accuracy * _PERCENT:7.2f} %")
@@ -225,13 +235,22 @@ def _print_table(result: EvaluationResult) -> None:
 def _evaluate_command(args: argparse.Namespace) -> int:
     weights = args.weights or default_weights_path()
     device = str(resolve_device(args.device))
-    config = DetectorConfig(crop_size_px=args.crop_size, input_scale=args.input_scale, symmetry=args.symmetry)
+    checks = _grasp_checks(args)
+    config = DetectorConfig(
+        crop_size_px=args.crop_size, input_scale=args.input_scale, symmetry=args.symmetry, checks=checks
+    )
     detector = GraspDetector.from_checkpoint(weights, config, device=device)
     dataset = open_dataset(args.dataset, args.root, args.depth_map)
     indices = None if args.all else split_indices(dataset, args.split, args.test_fraction, args.split_seed).test
-    result = evaluate(detector, dataset, indices, batch_size=args.batch_size, progress=not args.json)
+    if checks.active:
+        # The grasp a robot would be sent, through the live path; the paper's top-1 metric knows no checks.
+        result = evaluate_checked(detector, dataset, indices, progress=not args.json)
+    else:
+        result = evaluate(detector, dataset, indices, batch_size=args.batch_size, progress=not args.json)
     baseline = None
-    if args.baseline:
+    if args.baseline and checks.active:
+        baseline = evaluate_checked(make_predictor("blob", config=config), dataset, indices)
+    elif args.baseline:
         baseline = evaluate_predictor(lambda sample: blob_grasp(sample.depth_m), dataset, indices)
     if args.grid is not None:
         records = result.records[: args.grid_images]
@@ -254,6 +273,7 @@ def _evaluate_command(args: argparse.Namespace) -> int:
                     "weights": str(weights),
                     "symmetry": args.symmetry,
                     "input_scale": detector.scale_description(),
+                    "grasp_checks": dataclasses.asdict(checks) if checks.active else None,
                     **({"baseline": baseline.summary()} if baseline is not None else {}),
                 }
             )
@@ -279,11 +299,18 @@ def _add_evaluate_parser(subparsers: Any) -> None:
     parser.add_argument(
         "--baseline",
         action="store_true",
-        help="also score a depth-only geometric grasp (largest blob's centroid, across its minor axis)",
+        help="also score a depth-only geometric grasp (largest blob's centroid, across its minor axis), with the "
+        "same grasp checks",
     )
     parser.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     _add_symmetry_argument(parser)
     _add_input_scale_argument(parser)
+    _add_grasp_check_arguments(
+        parser,
+        "with any check on, each image scores the best grasp that survives the checks (none: a miss), one frame "
+        "at a time through the detector's live path, not the paper's top-1 evaluation; the checks need the "
+        "dataset's camera",
+    )
     parser.set_defaults(handler=_guarded("evaluate", _evaluate_command))
 
 
@@ -396,9 +423,7 @@ def _predict_command(args: argparse.Namespace) -> int:
     if input_scale == "metric" and not all(given):
         _LOG.info("no camera given (--fx --fy --cx --cy): input scale crop instead of metric")
         input_scale = "crop"
-    checks = GraspCheckConfig(
-        collision=args.collision_check, require_support=args.require_support, fit_opening=args.fit_opening
-    )
+    checks = _grasp_checks(args)
     if checks.active and not all(given):
         raise ValueError("the grasp checks need the camera: give --fx --fy --cx --cy")
     config = DetectorConfig(
@@ -447,32 +472,51 @@ def _add_predict_parser(subparsers: Any) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     _add_symmetry_argument(parser)
     _add_input_scale_argument(parser)
-    _add_grasp_check_arguments(parser)
+    _add_grasp_check_arguments(parser, "they need the camera: --fx --fy --cx --cy")
     parser.set_defaults(handler=_guarded("predict", _predict_command))
 
 
-def _add_grasp_check_arguments(parser: argparse.ArgumentParser) -> None:
-    """The detector node's check parameters, as flags; they need the camera (``--fx --fy --cx --cy``)."""
+def _add_grasp_check_arguments(parser: argparse.ArgumentParser, how_used: str) -> None:
+    """The detector node's check parameters, as flags, in a group that says ``how_used``."""
     defaults = GraspCheckConfig()
-    parser.add_argument(
+    group = parser.add_argument_group("grasp checks (the detector node's; off by default here)", how_used)
+    group.add_argument(
         "--collision-check",
         choices=COLLISION_MODES,
         default=defaults.collision,
         help="test each grasp's finger pads against the depth image: reject or downweight a grasp whose pad would "
         "land on something taller",
     )
-    parser.add_argument(
+    group.add_argument(
         "--require-support",
         action=argparse.BooleanOptionalAction,
         default=defaults.require_support,
         help="reject a grasp with nothing standing above the table between its fingers",
     )
-    parser.add_argument(
+    group.add_argument(
         "--fit-opening",
         action=argparse.BooleanOptionalAction,
         default=defaults.fit_opening,
         help="centre each grasp on the object's extent along its closing line and open it to that extent plus a "
         "clearance; reject it where the object is wider than the gripper opens",
+    )
+    group.add_argument(
+        "--fit-max-turn",
+        type=float,
+        default=defaults.fit_turn_max_deg,
+        metavar="DEGREES",
+        help="with --fit-opening, also turn the closing axis by up to this many degrees where the object is "
+        "narrower (the node's fit_max_turn; 0: never turn)",
+    )
+
+
+def _grasp_checks(args: argparse.Namespace) -> GraspCheckConfig:
+    """The checks the flags of :func:`_add_grasp_check_arguments` ask for."""
+    return GraspCheckConfig(
+        collision=args.collision_check,
+        require_support=args.require_support,
+        fit_opening=args.fit_opening,
+        fit_turn_max_deg=args.fit_max_turn,
     )
 
 

@@ -8,6 +8,11 @@ image pixels, and
 :func:`~aegdn_core.geometry.is_grasp_correct` against the sample's own rectangles in those pixels
 (exact polygon IoU) at each Jaccard threshold. Labels are never resized or cropped for the test,
 so a rectangle that the crop cuts is still scored whole.
+
+:func:`evaluate_checked` scores instead the grasp a robot would be sent: the first of the detector's ranked
+grasps that survives its grasp checks (the opening fit, the pads, the support), each sample seen through its own
+camera; a sample where none survives is a miss. It is the detector's live path, one frame at a time, and not
+the paper's evaluation.
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ from aegdn_core.geometry import (
 )
 from aegdn_core.grasp import DetectedGrasp, GraspRectangle, rectangle_corners
 from aegdn_core.model import ModelConfig
-from aegdn_core.pipeline import DetectorConfig, GraspDetector
+from aegdn_core.pipeline import DetectorConfig, GraspDetector, GraspPredictor
 from aegdn_core.postprocess import best_grasp
 from aegdn_core.preprocess import CropResize, prepare_input
 from aegdn_core.symmetry import symmetric_forward, symmetries
@@ -51,6 +56,7 @@ __all__ = [
     "EvaluationResult",
     "ImageEvaluation",
     "evaluate",
+    "evaluate_checked",
     "evaluate_predictor",
     "save_prediction_grid",
     "threshold_key",
@@ -82,8 +88,8 @@ class ImageEvaluation:
     index: int
     sample_id: str
     object_id: str
-    prediction: DetectedGrasp
-    """The top-1 grasp in original image pixels."""
+    prediction: DetectedGrasp | None
+    """The top-1 grasp in original image pixels; None where the predictor had no usable grasp (a miss)."""
     truth_count: int
     correct: tuple[bool, ...]
     """Per threshold of the result, in its order."""
@@ -133,11 +139,12 @@ class EvaluationResult:
         return float(np.median(ratios)) if ratios else math.nan
 
     def summary(self) -> dict[str, Any]:
-        """``{"images": N, "accuracy": {"0.25": a, ...}, "correct": {"0.25": n, ...},
+        """``{"images": N, "without_grasp": m, "accuracy": {"0.25": a, ...}, "correct": {"0.25": n, ...},
         "median_opening_ratio": r}``, JSON-ready (``r`` None when no image has a truth)."""
         ratio = self.median_opening_ratio
         return {
             "images": self.images,
+            "without_grasp": sum(record.prediction is None for record in self.records),
             "accuracy": {threshold_key(t): a for t, a in zip(self.thresholds, self.accuracy, strict=True)},
             "correct": {threshold_key(t): c for t, c in zip(self.thresholds, self.correct, strict=True)},
             "median_opening_ratio": ratio if math.isfinite(ratio) else None,
@@ -236,21 +243,50 @@ def evaluate(
 
 
 def evaluate_predictor(
-    predict: Callable[[GraspSample], DetectedGrasp],
+    predict: Callable[[GraspSample], DetectedGrasp | None],
     dataset: GraspDataset,
     indices: Sequence[int] | None = None,
     thresholds: Sequence[float] = JACCARD_THRESHOLDS,
+    progress: bool = False,
 ) -> EvaluationResult:
     """Top-1 accuracy of any grasp predictor (original image pixels in, as :func:`evaluate` scores a network).
 
-    For yardsticks such as :func:`aegdn_core.baseline.blob_grasp`, which need no crop and no model.
+    For yardsticks such as :func:`aegdn_core.baseline.blob_grasp`, which need no crop and no model. ``predict``
+    returns None where it has no grasp to give: that sample is a miss at every threshold.
     """
     chosen = _chosen_indices(dataset, indices)
     records = []
-    for index in chosen:
+    for index in tqdm(chosen, desc="evaluate", unit="image", disable=not progress, leave=False):
         sample = dataset.load(index)
         records.append(_scored(index, sample, predict(sample), thresholds))
     return EvaluationResult.from_records(records, thresholds)
+
+
+def evaluate_checked(
+    predictor: GraspPredictor,
+    dataset: GraspDataset,
+    indices: Sequence[int] | None = None,
+    thresholds: Sequence[float] = JACCARD_THRESHOLDS,
+    progress: bool = False,
+) -> EvaluationResult:
+    """Top-1 accuracy of the grasp ``predictor`` would act on: the best of :meth:`GraspPredictor.detect`'s
+    usable candidates, after the grasp checks of its config, each sample through its own camera.
+
+    Any predictor (the network, the blob grasp) is scored by the same rule. A sample where no candidate is
+    above the quality threshold or survives the checks is a miss. Raises :class:`DatasetError` for a sample
+    without a camera, which the checks cannot measure without.
+    """
+
+    def acted_on(sample: GraspSample) -> DetectedGrasp | None:
+        if sample.intrinsics is None:
+            raise DatasetError(
+                f"sample {sample.sample_id!r} has no camera intrinsics: "
+                "the grasp checks measure in metres and need them"
+            )
+        usable = predictor.detect(sample.rgb, sample.depth_m, sample.intrinsics).valid
+        return usable[0].image if usable else None
+
+    return evaluate_predictor(acted_on, dataset, indices, thresholds, progress)
 
 
 def _chosen_indices(dataset: GraspDataset, indices: Sequence[int] | None) -> list[int]:
@@ -260,7 +296,20 @@ def _chosen_indices(dataset: GraspDataset, indices: Sequence[int] | None) -> lis
     return chosen
 
 
-def _scored(index: int, sample: GraspSample, grasp: DetectedGrasp, thresholds: Sequence[float]) -> ImageEvaluation:
+def _scored(
+    index: int, sample: GraspSample, grasp: DetectedGrasp | None, thresholds: Sequence[float]
+) -> ImageEvaluation:
+    if grasp is None:
+        return ImageEvaluation(
+            index=index,
+            sample_id=sample.sample_id,
+            object_id=sample.object_id,
+            prediction=None,
+            truth_count=len(sample.rectangles),
+            correct=tuple(False for _ in thresholds),
+            best_iou=0.0,
+            opening_ratio=math.nan,
+        )
     return ImageEvaluation(
         index=index,
         sample_id=sample.sample_id,
@@ -303,7 +352,7 @@ def _scaled(rect: GraspRectangle, scale: float, offset_xy: tuple[int, int]) -> G
 
 
 def _tile(
-    sample: GraspSample, prediction: DetectedGrasp, truths: Sequence[GraspRectangle], tile_px: int
+    sample: GraspSample, prediction: DetectedGrasp | None, truths: Sequence[GraspRectangle], tile_px: int
 ) -> NDArray[np.uint8]:
     height, width = sample.rgb.shape[:2]
     scale = tile_px / max(height, width)
@@ -314,25 +363,26 @@ def _tile(
         sample.rgb, (new_w, new_h), interpolation=cv2.INTER_AREA
     )
     tile = _draw_truths(tile, [_scaled(rect, scale, offset) for rect in truths])
-    moved = DetectedGrasp(_scaled(prediction.rectangle, scale, offset), prediction.quality)
-    tile = draw_grasp_rectangles(tile, [moved])
-    cv2.putText(
-        tile, sample.sample_id, _LABEL_ORIGIN_PX, cv2.FONT_HERSHEY_SIMPLEX, _LABEL_SCALE, _LABEL_RGB, 1, cv2.LINE_AA
-    )
+    if prediction is not None:
+        moved = DetectedGrasp(_scaled(prediction.rectangle, scale, offset), prediction.quality)
+        tile = draw_grasp_rectangles(tile, [moved])
+    label = sample.sample_id if prediction is not None else f"{sample.sample_id}: no grasp"
+    cv2.putText(tile, label, _LABEL_ORIGIN_PX, cv2.FONT_HERSHEY_SIMPLEX, _LABEL_SCALE, _LABEL_RGB, 1, cv2.LINE_AA)
     return tile
 
 
 def save_prediction_grid(
     path: str | os.PathLike[str],
     samples: Sequence[GraspSample],
-    predictions: Sequence[DetectedGrasp | GraspRectangle],
+    predictions: Sequence[DetectedGrasp | GraspRectangle | None],
     truths: Sequence[Sequence[GraspRectangle]],
     n: int = GRID_IMAGES,
     tile_px: int = GRID_TILE_PX,
 ) -> Path:
     """Write a PNG grid of the first ``n`` images: truths in :data:`TRUTH_RGB`, the prediction on top.
 
-    ``predictions[i]`` and ``truths[i]`` are in the original pixels of ``samples[i]``. Returns the path.
+    ``predictions[i]`` and ``truths[i]`` are in the original pixels of ``samples[i]``; a None prediction (no
+    grasp) draws the truths alone. Returns the path.
     """
     if not len(samples) == len(predictions) == len(truths):
         raise InputError(
@@ -345,7 +395,7 @@ def save_prediction_grid(
         raise InputError(f"tile_px must be positive, got {tile_px}")
     tiles = []
     for sample, prediction, truth in zip(samples[:count], predictions[:count], truths[:count], strict=True):
-        grasp = prediction if isinstance(prediction, DetectedGrasp) else DetectedGrasp(prediction, 1.0)
+        grasp = prediction if isinstance(prediction, DetectedGrasp | None) else DetectedGrasp(prediction, 1.0)
         tiles.append(_tile(sample, grasp, truth, tile_px))
     columns = math.ceil(math.sqrt(count))
     rows = math.ceil(count / columns)

@@ -26,7 +26,8 @@ from aegdn_core.symmetry import DEFAULT_SYMMETRY
 from aegdn_core.training.data import write_dataset_card, write_jacquard_view
 
 NETWORK_PX = 24
-TABLETOP = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real" / "tabletop" / "blue_mug.npy"
+REAL_SAMPLES = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real"
+TABLETOP = REAL_SAMPLES / "tabletop" / "blue_mug.npy"
 
 
 @pytest.fixture(autouse=True)
@@ -292,11 +293,12 @@ def test_predict_runs_the_grasp_checks_on_the_real_tabletop_frame(
     rejected = [g for g in supported if unsupported in g["rejection"]]
     assert rejected
     assert all(g["camera"] is None for g in rejected)
-    grasps("--fit-opening", "--collision-check", "downweight")
-    assert [(c.checks.collision, c.checks.require_support, c.checks.fit_opening) for c in configs] == [
-        ("off", False, False),
-        ("off", True, False),
-        ("downweight", False, True),
+    grasps("--fit-opening", "--fit-max-turn", "30", "--collision-check", "downweight")
+    checks = [c.checks for c in configs]
+    assert [(c.collision, c.require_support, c.fit_opening, c.fit_turn_max_deg) for c in checks] == [
+        ("off", False, False, 0.0),
+        ("off", True, False, 0.0),
+        ("downweight", False, True, 30.0),
     ]
 
 
@@ -442,3 +444,33 @@ def test_evaluate_says_how_it_scaled_the_input_and_reports_the_opening_ratio(
     metric = _metric_weights(tmp_path / "metric.safetensors", 0.01)
     assert _run([*argv, "--weights", str(metric)]) == cli_tasks.EXIT_FAILED
     assert "the metric input scale needs the camera's intrinsics" in capsys.readouterr().err
+
+
+def test_evaluate_with_grasp_checks_refuses_views_without_a_camera(
+    synthetic_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    weights = _weights(tmp_path / "w.safetensors", quality=0.8)
+    argv = ["evaluate", "--dataset", "synthetic", "--root", str(synthetic_root), "--all", "--weights", str(weights)]
+    assert _run([*argv, "--fit-opening"]) == cli_tasks.EXIT_FAILED
+    assert "has no camera intrinsics: the grasp checks measure in metres" in capsys.readouterr().err
+
+
+def test_evaluate_with_the_opening_fit_scores_real_cornell_openings_nearer_the_labels(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The shipped weights on the six real Cornell frames: their openings are a median 1.8 times the labels';
+    the fit and its turn (the node's defaults) bring that to about 1.3, and the blob grasp is scored alike."""
+    cornell = REAL_SAMPLES / "cornell"
+    if not cornell.is_dir():
+        pytest.skip("the real Cornell samples are not available")
+    argv = ["evaluate", "--dataset", "cornell", "--root", str(cornell), "--all", "--json", "--device", "cpu"]
+    assert _run(argv) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert _run([*argv, "--fit-opening", "--fit-max-turn", "45", "--baseline"]) == 0
+    fitted = json.loads(capsys.readouterr().out)
+    assert plain["grasp_checks"] is None
+    assert fitted["grasp_checks"]["fit_opening"] is True
+    assert fitted["grasp_checks"]["fit_turn_max_deg"] == 45.0
+    assert abs(math.log(fitted["median_opening_ratio"])) < abs(math.log(plain["median_opening_ratio"]))
+    assert fitted["correct"]["0.35"] >= plain["correct"]["0.35"]
+    assert fitted["baseline"]["images"] == 6

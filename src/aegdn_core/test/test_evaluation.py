@@ -207,6 +207,7 @@ def test_summary_is_json_ready_with_fractions_per_threshold() -> None:
     summary = evaluate(_detector(TRUTH.angle_rad), _Samples([(TRUTH,)])).summary()
     assert summary == {
         "images": 1,
+        "without_grasp": 0,
         "accuracy": {"0.25": 1.0, "0.30": 1.0, "0.35": 1.0},
         "correct": {"0.25": 1, "0.30": 1, "0.35": 1},
         "median_opening_ratio": pytest.approx(1.0, rel=1e-5),
