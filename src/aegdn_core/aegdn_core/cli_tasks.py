@@ -508,6 +508,14 @@ def _add_grasp_check_arguments(parser: argparse.ArgumentParser, how_used: str) -
         help="with --fit-opening, also turn the closing axis by up to this many degrees where the object is "
         "narrower (the node's fit_max_turn; 0: never turn)",
     )
+    group.add_argument(
+        "--fit-max-slide",
+        type=float,
+        default=defaults.fit_slide_max_m,
+        metavar="METRES",
+        help="with --fit-opening, also slide the grasp along its jaws by up to this distance into a waist of the "
+        "object (the node's fit_max_slide; 0: never slide)",
+    )
 
 
 def _grasp_checks(args: argparse.Namespace) -> GraspCheckConfig:
@@ -517,6 +525,7 @@ def _grasp_checks(args: argparse.Namespace) -> GraspCheckConfig:
         require_support=args.require_support,
         fit_opening=args.fit_opening,
         fit_turn_max_deg=args.fit_max_turn,
+        fit_slide_max_m=args.fit_max_slide,
     )
 
 

@@ -62,6 +62,8 @@ _FILL_SHIFT_BITS = 4
 """cv2.fillPoly takes integer vertices; 4 fractional bits keep the footprints' sub-pixel positions."""
 _FIT_STEP_PX = 0.5
 """The opening fit samples its closing line every half pixel."""
+_MAX_SLIDE_M = 0.1
+"""The farthest the fit may slide a grasp along its jaws: beyond it, it is another grasp, not a correction."""
 _MIN_NORMAL_NORM = 1e-12
 """Below this the three sampled points are (nearly) collinear and define no plane."""
 
@@ -246,8 +248,12 @@ class GraspCheckConfig:
     object is wider than ``max_opening_m`` even in its top ``fit_pinch_depth_m`` is rejected. Gaps up to
     ``fit_gap_m`` (depth holes, seams) do not end the extent. With ``fit_turn_max_deg`` above 0 the fit also
     tries the closing axis turned by multiples of ``fit_turn_step_deg`` up to that angle, each way, and takes
-    the turn across which the object is narrowest, when it is narrower by more than ``fit_turn_min_gain_m``
-    than every smaller turn that fits.
+    the turn across which the object is narrowest, when it is narrower by more than ``fit_min_gain_m``
+    than every smaller turn that fits. With ``fit_slide_max_m`` above 0 it then slides the grasp along its jaws
+    (across the closing line) by multiples of ``fit_slide_step_m`` up to that distance, each way, into a waist:
+    a place where the object is narrower by more than ``fit_min_gain_m`` than at the grasp and than somewhere
+    farther on (a lying bottle's middle). A shape that only narrows towards its end (a ball, a box's corner) is
+    never slid: its narrowest section there is no grip.
     """
 
     collision: CollisionMode = "off"
@@ -263,7 +269,9 @@ class GraspCheckConfig:
     fit_pinch_depth_m: float = 0.005
     fit_turn_max_deg: float = 0.0
     fit_turn_step_deg: float = 15.0
-    fit_turn_min_gain_m: float = 0.005
+    fit_slide_max_m: float = 0.0
+    fit_slide_step_m: float = 0.005
+    fit_min_gain_m: float = 0.005
     gripper: GripperGeometry = field(default_factory=GripperGeometry)
 
     def __post_init__(self) -> None:
@@ -277,8 +285,14 @@ class GraspCheckConfig:
         step = self.fit_turn_step_deg
         _require(math.isfinite(step) and step > 0.0, owner, "fit_turn_step_deg", "finite and positive", step)
         _require(0.0 <= self.fit_turn_max_deg <= 90.0, owner, "fit_turn_max_deg", "in [0, 90]", self.fit_turn_max_deg)
+        slide_step = self.fit_slide_step_m
+        _require(
+            math.isfinite(slide_step) and slide_step > 0.0, owner, "fit_slide_step_m", "finite and positive", slide_step
+        )
+        slide = self.fit_slide_max_m
+        _require(math.isfinite(slide) and 0.0 <= slide <= _MAX_SLIDE_M, owner, "fit_slide_max_m", "in [0, 0.1]", slide)
         names = ("clearance_m", "min_object_height_m", "fit_clearance_m", "fit_gap_m", "fit_pinch_depth_m")
-        for name in (*names, "fit_turn_min_gain_m"):
+        for name in (*names, "fit_min_gain_m"):
             value = getattr(self, name)
             _require(math.isfinite(value) and value >= 0.0, owner, name, "finite and >= 0", value)
         for name in ("min_support_fraction", "max_colliding_fraction"):
@@ -627,6 +641,54 @@ def _turned(grasp: DetectedGrasp, turn_deg: float) -> DetectedGrasp:
     return DetectedGrasp(replace(rect, angle_rad=rect.angle_rad + math.radians(turn_deg)), grasp.quality)
 
 
+def _slid(grasp: DetectedGrasp, slide_px: float) -> DetectedGrasp:
+    """``grasp`` moved ``slide_px`` along its jaws, square to its closing axis ``(cos a, -sin a)``."""
+    rect = grasp.rectangle
+    return DetectedGrasp(
+        replace(
+            rect,
+            center_x=rect.center_x + slide_px * math.sin(rect.angle_rad),
+            center_y=rect.center_y + slide_px * math.cos(rect.angle_rad),
+        ),
+        grasp.quality,
+    )
+
+
+def _into_a_waist(
+    grasp: DetectedGrasp,
+    fit: OpeningFit,
+    depth: NDArray[np.float64],
+    plane: SupportPlane,
+    heights: NDArray[np.float64],
+    intrinsics: CameraIntrinsics,
+    config: GraspCheckConfig,
+) -> tuple[DetectedGrasp, OpeningFit]:
+    """``grasp`` (fitted as ``fit``) slid along its jaws into the narrowest waist within ``fit_slide_max_m``, or
+    as it is where there is none (see :class:`GraspCheckConfig`)."""
+    steps = int(round(config.fit_slide_max_m / config.fit_slide_step_m, 9))
+    gain = config.fit_min_gain_m
+    best = (grasp, fit)
+    for sign in (1.0, -1.0):
+        # Extents at growing slides, until the jaws leave the object; a too-wide section counts as wider.
+        seen: list[tuple[DetectedGrasp, OpeningFit]] = []
+        for k in range(1, steps + 1):
+            slid = _slid(grasp, sign * k * config.fit_slide_step_m * fit.px_per_m)
+            rect = slid.rectangle
+            slid_depth_m = robust_depth_m(depth, rect.center_x, rect.center_y)
+            if not (math.isfinite(slid_depth_m) and slid_depth_m > 0.0):
+                break
+            slid_fit = fit_opening(slid, depth, plane, heights, slid_depth_m, intrinsics, config)
+            if slid_fit is None:
+                break
+            seen.append((slid, slid_fit))
+        widths = [math.inf if f.too_wide else f.extent_m for _, f in seen]
+        for k, (slid, slid_fit) in enumerate(seen):
+            narrower = widths[k] < fit.extent_m - gain and widths[k] < best[1].extent_m
+            if narrower and any(farther > widths[k] + gain for farther in widths[k + 1 :]):
+                best = (slid, slid_fit)
+    return best
+
+
 def _fitted_to_depth(
     grasp: DetectedGrasp,
     depth: NDArray[np.float64],
@@ -637,7 +699,8 @@ def _fitted_to_depth(
     config: GraspCheckConfig,
 ) -> DetectedGrasp | None:
     """``grasp`` fitted by :func:`fit_opening`, turned by up to ``fit_turn_max_deg`` where the object is narrower
-    by ``fit_turn_min_gain_m`` there; the same object when there is nothing to fit, None when nothing fits."""
+    by ``fit_min_gain_m`` there, then slid into a waist within ``fit_slide_max_m``; the same object when there
+    is nothing to fit, None when nothing fits."""
     steps = int(config.fit_turn_max_deg // config.fit_turn_step_deg) if config.fit_turn_max_deg > 0 else 0
     turns = [0.0] + [sign * k * config.fit_turn_step_deg for k in range(1, steps + 1) for sign in (1.0, -1.0)]
     best: tuple[DetectedGrasp, OpeningFit] | None = None
@@ -650,10 +713,12 @@ def _fitted_to_depth(
             continue
         if fit.too_wide:
             continue
-        if best is None or fit.extent_m < best[1].extent_m - config.fit_turn_min_gain_m:
+        if best is None or fit.extent_m < best[1].extent_m - config.fit_min_gain_m:
             best = (turned, fit)
     if best is None:
         return None
+    if config.fit_slide_max_m > 0.0:
+        best = _into_a_waist(*best, depth, plane, heights, intrinsics, config)
     return _fitted_grasp(best[0], best[1], config)
 
 

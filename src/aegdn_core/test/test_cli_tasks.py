@@ -293,13 +293,15 @@ def test_predict_runs_the_grasp_checks_on_the_real_tabletop_frame(
     rejected = [g for g in supported if unsupported in g["rejection"]]
     assert rejected
     assert all(g["camera"] is None for g in rejected)
-    grasps("--fit-opening", "--fit-max-turn", "30", "--collision-check", "downweight")
+    grasps("--fit-opening", "--fit-max-turn", "30", "--fit-max-slide", "0.04", "--collision-check", "downweight")
     checks = [c.checks for c in configs]
-    assert [(c.collision, c.require_support, c.fit_opening, c.fit_turn_max_deg) for c in checks] == [
-        ("off", False, False, 0.0),
-        ("off", True, False, 0.0),
-        ("downweight", False, True, 30.0),
+    turns = [(c.fit_turn_max_deg, c.fit_slide_max_m) for c in checks]
+    assert [(c.collision, c.require_support, c.fit_opening) for c in checks] == [
+        ("off", False, False),
+        ("off", True, False),
+        ("downweight", False, True),
     ]
+    assert turns == [(0.0, 0.0), (0.0, 0.0), (30.0, 0.04)]
 
 
 def test_predict_refuses_grasp_checks_without_a_camera(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -247,3 +247,61 @@ def test_a_turn_that_gains_less_than_the_minimum_keeps_the_predicted_angle() -> 
 def test_bad_turn_settings_name_the_field(values: dict[str, float], name: str) -> None:
     with pytest.raises(InputError, match=rf"GraspCheckConfig\.{name} must be"):
         GraspCheckConfig(**values)  # type: ignore[arg-type]
+
+
+SLIDE = GraspCheckConfig(fit_opening=True, fit_slide_max_m=0.04)
+
+
+def waisted_scene(lobe_m: float, waist_m: float) -> np.ndarray:
+    """A lying bottle seen from above: two lobes ``lobe_m`` across (along x), 55 mm long (along y), joined by a
+    waist ``waist_m`` across and 30 mm long centred on CENTRE."""
+    depth = np.full((INTRINSICS.height, INTRINSICS.width), TABLE_DEPTH_M)
+    top = TABLE_DEPTH_M - BOX_HEIGHT_M
+    rows, columns = np.indices(depth.shape)
+    along_m = (rows - CENTRE[1]) / PX_PER_M_AT_TOP
+    across_m = np.abs(columns - CENTRE[0] + 0.5) / PX_PER_M_AT_TOP
+    lobes = (np.abs(along_m) >= 0.015) & (np.abs(along_m) <= 0.07) & (across_m <= lobe_m / 2)
+    waist = (np.abs(along_m) < 0.015) & (across_m <= waist_m / 2)
+    depth[lobes | waist] = top
+    return depth
+
+
+def test_the_fit_slides_a_grasp_on_a_lobe_into_the_waist() -> None:
+    depth = waisted_scene(lobe_m=0.07, waist_m=0.045)
+    on_the_lobe = grasp_at(CENTRE[0], opening_m=0.05, y=CENTRE[1] - px(0.03))
+    kept = fitted(depth, on_the_lobe).grasp.rectangle
+    assert kept.center_y == on_the_lobe.rectangle.center_y
+    assert kept.opening_px / PX_PER_M_AT_TOP == pytest.approx(0.07 + 2 * CLEARANCE_M, abs=0.0015)
+    slid = fitted(depth, on_the_lobe, SLIDE).grasp.rectangle
+    assert abs(slid.center_y - CENTRE[1]) <= px(0.005)
+    assert slid.center_x == pytest.approx(CENTRE[0] - 0.5, abs=1.0)
+    assert slid.opening_px / PX_PER_M_AT_TOP == pytest.approx(0.045 + 2 * CLEARANCE_M, abs=0.0015)
+    assert math.degrees(slid.angle_rad) == pytest.approx(0.0)
+
+
+def test_a_waist_that_gains_less_than_the_minimum_is_not_slid_into() -> None:
+    depth = waisted_scene(lobe_m=0.07, waist_m=0.067)
+    on_the_lobe = grasp_at(CENTRE[0], opening_m=0.05, y=CENTRE[1] - px(0.03))
+    assert fitted(depth, on_the_lobe, SLIDE).grasp.rectangle.center_y == on_the_lobe.rectangle.center_y
+
+
+def test_a_shape_that_only_narrows_towards_its_edge_is_not_slid() -> None:
+    """On a round can 70 mm across, 20 mm off its centre: every slide outwards is narrower, but nothing farther
+    on is wider again, so it is no waist; a grip there would squeeze the can out. The pads, 20 mm wide, reach
+    to 10 mm off the centre, where the can is 2 sqrt(35² - 10²) = 67 mm across."""
+    depth = np.full((INTRINSICS.height, INTRINSICS.width), TABLE_DEPTH_M)
+    rows, columns = np.indices(depth.shape)
+    depth[np.hypot(rows - CENTRE[1], columns - CENTRE[0]) <= px(0.035)] = BOX_TOP_DEPTH_M
+    off_centre = grasp_at(CENTRE[0], opening_m=0.05, y=CENTRE[1] + px(0.02))
+    rect = fitted(depth, off_centre, SLIDE).grasp.rectangle
+    assert rect.center_y == off_centre.rectangle.center_y
+    assert rect.opening_px / PX_PER_M_AT_TOP == pytest.approx(2 * math.sqrt(0.035**2 - 0.01**2) + 0.01, abs=0.002)
+
+
+@pytest.mark.parametrize(
+    ("values", "name"),
+    [({"fit_slide_max_m": 0.2}, "fit_slide_max_m"), ({"fit_slide_step_m": 0.0}, "fit_slide_step_m")],
+)
+def test_bad_slide_settings_name_the_field(values: dict[str, float], name: str) -> None:
+    with pytest.raises(InputError, match=rf"GraspCheckConfig\.{name} must be"):
+        GraspCheckConfig(**values)  # type: ignore[arg-type]

@@ -104,6 +104,8 @@ NODE_FIT_MAX_TURN_DEG = 45.0
 core's pipeline does not, so ``aegdn evaluate`` and the paper-faithful runs score the network's own rectangles.
 Measured on the YCB benchmark (docs/opening_fit), AE-GDN isolated / packed / pile: 61.5 / 51.4 / 45.5 % without,
 83.0 / 52.2 / 53.3 % with the opening fit, 86.7 / 66.7 / 63.2 % with the turn as well."""
+NODE_FIT_MAX_SLIDE_M = 0.0
+"""The slide into a waist is off in the node until the benchmark says it helps."""
 
 PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
@@ -267,6 +269,14 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
         float_range=(0.0, 90.0),
     ),
     ParameterSpec(
+        "fit_max_slide",
+        NODE_FIT_MAX_SLIDE_M,
+        "With fit_opening: also slide the grasp along its jaws by up to this many metres each way (in 5 mm steps) "
+        "into a waist, where the object is at least 5 mm narrower than at the grasp and than farther on (a lying "
+        "bottle's middle); 0 keeps the predicted place.",
+        float_range=(0.0, 0.1),
+    ),
+    ParameterSpec(
         "sync_slop",
         0.03,
         "Colour and depth images pair up when their stamps differ by at most this many seconds.",
@@ -396,6 +406,7 @@ class DetectorNodeConfig:
     require_support: bool
     fit_opening: bool
     fit_max_turn_deg: float
+    fit_max_slide_m: float
     sync_slop_s: float
     qos_depth: int
     qos_reliability: str
@@ -455,6 +466,7 @@ class DetectorNodeConfig:
                 require_support=self.require_support,
                 fit_opening=self.fit_opening,
                 fit_turn_max_deg=self.fit_max_turn_deg,
+                fit_slide_max_m=self.fit_max_slide_m,
             ),
         )
 
@@ -577,6 +589,7 @@ def config_from_values(values: Mapping[str, Any]) -> DetectorNodeConfig:
         require_support=read_flag(values, "require_support"),
         fit_opening=read_flag(values, "fit_opening"),
         fit_max_turn_deg=_number(values, "fit_max_turn"),
+        fit_max_slide_m=_number(values, "fit_max_slide"),
         sync_slop_s=_number(values, "sync_slop"),
         qos_depth=_integer(values, "qos_depth"),
         qos_reliability=read_choice(values, "qos_reliability", QOS_RELIABILITIES),

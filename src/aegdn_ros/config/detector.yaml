@@ -27,6 +27,7 @@
     require_support: false      # reject grasps with nothing above the table between the fingers
     fit_opening: true           # centre and open each grasp on the object's extent in the depth image
     fit_max_turn: 45.0          # deg the fit may turn a grasp's closing axis to the object's narrowest side
+    fit_max_slide: 0.0          # m the fit may slide a grasp along its jaws into a waist (0: off)
     # Inputs
     sync_slop: 0.03             # s between paired colour and depth stamps
     qos_depth: 5                # read-only

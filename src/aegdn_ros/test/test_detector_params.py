@@ -92,11 +92,13 @@ def test_the_config_hands_its_detection_settings_to_the_core() -> None:
     assert _config(input_scale="crop").detector_config().input_scale == "crop"
     post = detector_config.postprocess
     assert (post.quality_threshold, post.max_grasps, post.min_peak_distance_px) == (-1.0, 7, 4)
-    checks = _config(collision_check="reject", fit_opening=False, fit_max_turn=30).detector_config().checks
+    checks = _config(collision_check="reject", fit_opening=False, fit_max_turn=30, fit_max_slide=0.05).detector_config()
+    checks = checks.checks
     assert (checks.collision, checks.require_support, checks.fit_opening) == ("reject", False, False)
-    assert checks.fit_turn_max_deg == 30.0
+    assert (checks.fit_turn_max_deg, checks.fit_slide_max_m) == (30.0, 0.05)
     node_default = _config().detector_config().checks
     assert (node_default.collision, node_default.fit_opening, node_default.fit_turn_max_deg) == ("off", True, 45.0)
+    assert node_default.fit_slide_max_m == 0.0
 
 
 def test_transform_parameters_become_matrices_and_accept_integers() -> None:
