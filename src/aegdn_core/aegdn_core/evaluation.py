@@ -299,26 +299,16 @@ def _chosen_indices(dataset: GraspDataset, indices: Sequence[int] | None) -> lis
 def _scored(
     index: int, sample: GraspSample, grasp: DetectedGrasp | None, thresholds: Sequence[float]
 ) -> ImageEvaluation:
-    if grasp is None:
-        return ImageEvaluation(
-            index=index,
-            sample_id=sample.sample_id,
-            object_id=sample.object_id,
-            prediction=None,
-            truth_count=len(sample.rectangles),
-            correct=tuple(False for _ in thresholds),
-            best_iou=0.0,
-            opening_ratio=math.nan,
-        )
+    rect = None if grasp is None else grasp.rectangle
     return ImageEvaluation(
         index=index,
         sample_id=sample.sample_id,
         object_id=sample.object_id,
         prediction=grasp,
         truth_count=len(sample.rectangles),
-        correct=tuple(is_grasp_correct(grasp.rectangle, sample.rectangles, t) for t in thresholds),
-        best_iou=_best_iou(grasp.rectangle, sample.rectangles),
-        opening_ratio=_opening_ratio(grasp.rectangle, sample.rectangles),
+        correct=tuple(rect is not None and is_grasp_correct(rect, sample.rectangles, t) for t in thresholds),
+        best_iou=0.0 if rect is None else _best_iou(rect, sample.rectangles),
+        opening_ratio=math.nan if rect is None else _opening_ratio(rect, sample.rectangles),
     )
 
 
