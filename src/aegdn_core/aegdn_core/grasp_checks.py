@@ -542,9 +542,15 @@ def fit_opening(
         return float(along_m.min()) - half_pixel_m, float(along_m.max()) + half_pixel_m
 
     start_m, end_m = extent_m(at_fingertips, *run)
-    pinch_start_m, pinch_end_m = extent_m(at_pinch, *pinch_run)
     unbounded = pinch_run[0] == 0 or pinch_run[1] == len(along) - 1
-    too_wide = unbounded or pinch_end_m - pinch_start_m > gripper.max_opening_m
+    if unbounded:
+        return OpeningFit(start_m=start_m, end_m=end_m, too_wide=True, px_per_m=px_per_m)
+    pinch_within = run[0] <= pinch_run[0] and pinch_run[1] <= run[1]
+    if pinch_within and end_m - start_m <= gripper.max_opening_m:
+        # The pinch's points are among these, so its extent is no wider: the fit is within the stroke.
+        return OpeningFit(start_m=start_m, end_m=end_m, too_wide=False, px_per_m=px_per_m)
+    pinch_start_m, pinch_end_m = extent_m(at_pinch, *pinch_run)
+    too_wide = pinch_end_m - pinch_start_m > gripper.max_opening_m
     return OpeningFit(start_m=start_m, end_m=end_m, too_wide=too_wide, px_per_m=px_per_m)
 
 
