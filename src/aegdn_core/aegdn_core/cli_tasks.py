@@ -225,8 +225,8 @@ def _add_train_parser(subparsers: Any) -> None:
 
 
 def _print_table(result: EvaluationResult) -> None:
-    without_grasp = sum(record.prediction is None for record in result.records)
-    _write(f"images  {result.images}" + (f"  ({without_grasp} without a usable grasp)" if without_grasp else ""))
+    missed = f"  ({result.without_grasp} without a usable grasp)" if result.without_grasp else ""
+    _write(f"images  {result.images}{missed}")
     _write("jaccard  correct  accuracy")
     for threshold, correct, accuracy in zip(result.thresholds, result.correct, result.accuracy, strict=True):
         _write(f"{threshold_key(threshold):<7}  {correct:>7}  {accuracy * _PERCENT:7.2f} %")
@@ -242,16 +242,16 @@ def _evaluate_command(args: argparse.Namespace) -> int:
     detector = GraspDetector.from_checkpoint(weights, config, device=device)
     dataset = open_dataset(args.dataset, args.root, args.depth_map)
     indices = None if args.all else split_indices(dataset, args.split, args.test_fraction, args.split_seed).test
+    baseline = None
     if checks.active:
         # The grasp a robot would be sent, through the live path; the paper's top-1 metric knows no checks.
         result = evaluate_checked(detector, dataset, indices, progress=not args.json)
+        if args.baseline:
+            baseline = evaluate_checked(make_predictor("blob", config=config), dataset, indices)
     else:
         result = evaluate(detector, dataset, indices, batch_size=args.batch_size, progress=not args.json)
-    baseline = None
-    if args.baseline and checks.active:
-        baseline = evaluate_checked(make_predictor("blob", config=config), dataset, indices)
-    elif args.baseline:
-        baseline = evaluate_predictor(lambda sample: blob_grasp(sample.depth_m), dataset, indices)
+        if args.baseline:
+            baseline = evaluate_predictor(lambda sample: blob_grasp(sample.depth_m), dataset, indices)
     if args.grid is not None:
         records = result.records[: args.grid_images]
         samples = [dataset.load(record.index) for record in records]

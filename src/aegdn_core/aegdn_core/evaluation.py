@@ -132,6 +132,11 @@ class EvaluationResult:
         raise InputError(f"threshold {threshold} was not evaluated; thresholds are {self.thresholds}")
 
     @property
+    def without_grasp(self) -> int:
+        """Images where the predictor had no usable grasp to score (each a miss)."""
+        return sum(record.prediction is None for record in self.records)
+
+    @property
     def median_opening_ratio(self) -> float:
         """The median over images of :attr:`ImageEvaluation.opening_ratio` (NaN when no image has a truth):
         above 1 the predicted openings are wider than the labels', a sign of a scale the weights did not learn."""
@@ -144,7 +149,7 @@ class EvaluationResult:
         ratio = self.median_opening_ratio
         return {
             "images": self.images,
-            "without_grasp": sum(record.prediction is None for record in self.records),
+            "without_grasp": self.without_grasp,
             "accuracy": {threshold_key(t): a for t, a in zip(self.thresholds, self.accuracy, strict=True)},
             "correct": {threshold_key(t): c for t, c in zip(self.thresholds, self.correct, strict=True)},
             "median_opening_ratio": ratio if math.isfinite(ratio) else None,

@@ -38,6 +38,8 @@ from aegdn_core.grasp import DetectedGrasp
 
 __all__ = [
     "COLLISION_MODES",
+    "MAX_FIT_SLIDE_M",
+    "MAX_FIT_TURN_DEG",
     "CheckedGrasp",
     "CollisionMode",
     "GraspCheckConfig",
@@ -62,7 +64,9 @@ _FILL_SHIFT_BITS = 4
 """cv2.fillPoly takes integer vertices; 4 fractional bits keep the footprints' sub-pixel positions."""
 _FIT_STEP_PX = 0.5
 """The opening fit samples its closing line every half pixel."""
-_MAX_SLIDE_M = 0.1
+MAX_FIT_TURN_DEG = 90.0
+"""The farthest the fit may turn a closing axis: a quarter turn reaches every direction."""
+MAX_FIT_SLIDE_M = 0.1
 """The farthest the fit may slide a grasp along its jaws: beyond it, it is another grasp, not a correction."""
 _MIN_NORMAL_NORM = 1e-12
 """Below this the three sampled points are (nearly) collinear and define no plane."""
@@ -284,13 +288,15 @@ class GraspCheckConfig:
             _require(isinstance(value, bool), owner, name, "a bool", value)
         step = self.fit_turn_step_deg
         _require(math.isfinite(step) and step > 0.0, owner, "fit_turn_step_deg", "finite and positive", step)
-        _require(0.0 <= self.fit_turn_max_deg <= 90.0, owner, "fit_turn_max_deg", "in [0, 90]", self.fit_turn_max_deg)
+        turn = self.fit_turn_max_deg
+        _require(0.0 <= turn <= MAX_FIT_TURN_DEG, owner, "fit_turn_max_deg", f"in [0, {MAX_FIT_TURN_DEG:g}]", turn)
         slide_step = self.fit_slide_step_m
         _require(
             math.isfinite(slide_step) and slide_step > 0.0, owner, "fit_slide_step_m", "finite and positive", slide_step
         )
         slide = self.fit_slide_max_m
-        _require(math.isfinite(slide) and 0.0 <= slide <= _MAX_SLIDE_M, owner, "fit_slide_max_m", "in [0, 0.1]", slide)
+        in_range = math.isfinite(slide) and 0.0 <= slide <= MAX_FIT_SLIDE_M
+        _require(in_range, owner, "fit_slide_max_m", f"in [0, {MAX_FIT_SLIDE_M:g}]", slide)
         names = ("clearance_m", "min_object_height_m", "fit_clearance_m", "fit_gap_m", "fit_pinch_depth_m")
         for name in (*names, "fit_min_gain_m"):
             value = getattr(self, name)

@@ -27,7 +27,7 @@ from aegdn_core.backend_choice import BACKEND_CHOICES, PRECISION_CHOICES
 from aegdn_core.calibration import shipped_quality_threshold
 from aegdn_core.camera import matrix_from_xyz_quat
 from aegdn_core.errors import InputError
-from aegdn_core.grasp_checks import COLLISION_MODES, GraspCheckConfig
+from aegdn_core.grasp_checks import COLLISION_MODES, MAX_FIT_SLIDE_M, MAX_FIT_TURN_DEG, GraspCheckConfig
 from aegdn_core.model import INPUT_SIZE_MULTIPLE_PX, ModelConfig
 from aegdn_core.pipeline import INPUT_SCALES, DetectorConfig, default_weights_path
 from aegdn_core.postprocess import PostprocessConfig
@@ -106,6 +106,7 @@ Measured on the YCB benchmark (docs/opening_fit), AE-GDN isolated / packed / pil
 83.0 / 52.2 / 53.3 % with the opening fit, 86.7 / 66.7 / 63.2 % with the turn as well."""
 NODE_FIT_MAX_SLIDE_M = 0.0
 """The slide into a waist is off in the node until the benchmark says it helps."""
+_CHECK_DEFAULTS = GraspCheckConfig()
 
 PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
@@ -263,18 +264,20 @@ PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
         "fit_max_turn",
         NODE_FIT_MAX_TURN_DEG,
-        "With fit_opening: also try the closing axis turned by up to this many degrees each way (in 15 degree "
-        "steps) and take the turn across which the object is narrowest, when it is at least 5 mm narrower; 0 keeps "
-        "the predicted angle.",
-        float_range=(0.0, 90.0),
+        "With fit_opening: also try the closing axis turned by up to this many degrees each way (in "
+        f"{_CHECK_DEFAULTS.fit_turn_step_deg:g} degree steps) and take the turn across which the object is "
+        f"narrowest, when it is at least {_CHECK_DEFAULTS.fit_min_gain_m * 1000:g} mm narrower; 0 keeps the "
+        "predicted angle.",
+        float_range=(0.0, MAX_FIT_TURN_DEG),
     ),
     ParameterSpec(
         "fit_max_slide",
         NODE_FIT_MAX_SLIDE_M,
-        "With fit_opening: also slide the grasp along its jaws by up to this many metres each way (in 5 mm steps) "
-        "into a waist, where the object is at least 5 mm narrower than at the grasp and than farther on (a lying "
+        "With fit_opening: also slide the grasp along its jaws by up to this many metres each way (in "
+        f"{_CHECK_DEFAULTS.fit_slide_step_m * 1000:g} mm steps) into a waist, where the object is at least "
+        f"{_CHECK_DEFAULTS.fit_min_gain_m * 1000:g} mm narrower than at the grasp and than farther on (a lying "
         "bottle's middle); 0 keeps the predicted place.",
-        float_range=(0.0, 0.1),
+        float_range=(0.0, MAX_FIT_SLIDE_M),
     ),
     ParameterSpec(
         "sync_slop",
