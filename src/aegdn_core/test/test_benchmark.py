@@ -118,7 +118,9 @@ def test_a_given_checkpoint_is_used_and_named(tmp_path) -> None:
     model = build_model(config)
     path = tmp_path / "tiny.safetensors"
     save_checkpoint(path, model, config)
-    result = run_benchmark(BenchmarkConfig(backends=(("fused", "fp32"),), peers=False, weights=str(path), **TINY))
+    result = run_benchmark(
+        BenchmarkConfig(backends=(("fused", "fp32"),), peers=False, runtimes=(), weights=str(path), **TINY)
+    )
     assert result.aegdn.weights == f"trained: {path}"
     assert result.peers == ()
 
@@ -129,6 +131,8 @@ def test_cli_prints_one_json_object(capsys: pytest.CaptureFixture[str]) -> None:
             "benchmark",
             "--json",
             "--no-peers",
+            "--runtimes",
+            "none",
             "--input-size",
             "24",
             "--dense-layers",

@@ -66,7 +66,10 @@ def test_inherit_changes_nothing_and_unknown_policies_are_refused(monkeypatch: p
 
 @pytest.mark.parametrize(("policy", "described"), [("passive", "passive"), ("spin", f"spin {SPIN_COUNT}")])
 def test_benchmark_command_runs_under_the_wait_it_was_asked_for(policy: str, described: str) -> None:
-    tiny = "--no-peers --input-size 24 --dense-layers 1 --repeats 1 --warmup 0 --scenes 1 --backends fused-fp32"
+    tiny = (
+        "--no-peers --runtimes none --input-size 24 --dense-layers 1 --repeats 1 --warmup 0 --scenes 1 "
+        "--backends fused-fp32"
+    )
     code = (
         "import sys\nfrom aegdn_core.cli import main\n"
         f"sys.exit(main(['benchmark', '--json', '--omp-wait', '{policy}', *{tiny.split()!r}]))\n"

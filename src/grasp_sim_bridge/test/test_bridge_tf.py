@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import rclpy
 from geometry_msgs.msg import PoseStamped, TransformStamped
-from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -73,8 +73,11 @@ class Listener(Node):
         self.frames = 0
         self.latched_messages: dict[str, list[Any]] = {}
         self.group = ReentrantCallbackGroup()
+        # One /tf callback at a time: with the shared reentrant group two threads could append in either order,
+        # and the list would not be the order in which the messages arrived.
         self.create_subscription(
-            TFMessage, TF_TOPIC, self._keep(self.tf.append), _QUEUE_DEPTH, callback_group=self.group
+            TFMessage, TF_TOPIC, self._keep(self.tf.append), _QUEUE_DEPTH,
+            callback_group=MutuallyExclusiveCallbackGroup(),
         )  # fmt: skip
         self.create_subscription(
             Clock, CLOCK_TOPIC, self._keep(lambda msg: self.clock_ns.append(time_to_ns(msg.clock))), _QUEUE_DEPTH,
