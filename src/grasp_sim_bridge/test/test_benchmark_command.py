@@ -88,30 +88,60 @@ def test_piles_never_hold_the_excluded_objects_and_packed_scenes_hold_five_disti
     assert all(len(set(p.objects)) == 5 for p in round_plan("packed", 20, seed=1))
 
 
-@pytest.mark.slow
-@needs_ycb
-@pytest.mark.parametrize("scenario", ["isolated", "packed", "pile"])
-def test_one_round_with_the_blob_predictor_runs_through_the_nodes(scenario: str, tmp_path: Path) -> None:
+def _one_round(scenarios: str, out: Path, extra: tuple[str, ...] = ()) -> dict:
+    """One round of each of ``scenarios`` (comma list) with the blob predictor, through one set of nodes."""
     assert os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") == "LOCALHOST"
-    command = ["ros2", "run", "grasp_sim_bridge", "benchmark", "--scenario", scenario, "--predictor", "blob",
-               "--rounds", "1", "--seed", "11", "--json", "--no-progress", "--log-dir", str(tmp_path / "logs"),
-               "--out", str(tmp_path / "out")]  # fmt: skip
-    if scenario == "isolated":
-        command += ["--attempts-per-object", "1", "--objects", ",".join(ISOLATED_OBJECTS)]
+    command = ["ros2", "run", "grasp_sim_bridge", "benchmark", "--scenario", scenarios, "--predictor", "blob",
+               "--rounds", "1", "--seed", "11", "--json", "--no-progress", "--log-dir", str(out / "logs"),
+               "--out", str(out / "out"), *extra]  # fmt: skip
     result = subprocess.run(command, capture_output=True, text=True, timeout=BENCHMARK_TIMEOUT_S, check=False)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    data = json.loads(result.stdout.strip().splitlines()[-1])
-    (entry,) = data["results"]
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def clutter_round(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:
+    """Packed and pile share one run: the nodes start once per predictor, whatever the scenarios."""
+    out = tmp_path_factory.mktemp("clutter_round")
+    return _one_round("packed,pile", out), out / "out"
+
+
+def _check_round(entry: dict, scenario: str, objects: int) -> None:
     scenes = len(ISOLATED_OBJECTS) if scenario == "isolated" else 1
     assert (entry["scenario"], entry["predictor"], entry["rounds"]) == (scenario, "blob", scenes)
-    assert entry["objects_presented"] == (len(ISOLATED_OBJECTS) if scenario == "isolated" else 5)
+    assert entry["objects_presented"] == objects
     assert entry["attempts"] >= 1
     assert 0 <= entry["successes"] <= entry["attempts"]
     assert entry["objects_removed"] == entry["successes"], "every held grasp takes its object off the table"
-    lines = (tmp_path / "out" / "attempts.jsonl").read_text().splitlines()
-    assert len(lines) == entry["rounds"]
-    assert (tmp_path / "out" / "success_rates.png").stat().st_size > 0
-    assert "| " + scenario + " | blob |" in (tmp_path / "out" / "results.md").read_text()
+
+
+@pytest.mark.slow
+@needs_ycb
+def test_one_isolated_round_with_the_blob_predictor_runs_through_the_nodes(tmp_path: Path) -> None:
+    extra = ("--attempts-per-object", "1", "--objects", ",".join(ISOLATED_OBJECTS))
+    data = _one_round("isolated", tmp_path, extra)
+    (entry,) = data["results"]
+    _check_round(entry, "isolated", len(ISOLATED_OBJECTS))
+    out = tmp_path / "out"
+    assert len((out / "attempts.jsonl").read_text().splitlines()) == entry["rounds"]
+    assert (out / "success_rates.png").stat().st_size > 0
+    assert "| isolated | blob |" in (out / "results.md").read_text()
+
+
+@pytest.mark.slow
+@needs_ycb
+@pytest.mark.parametrize("scenario", ["packed", "pile"])
+def test_one_clutter_round_with_the_blob_predictor_runs_through_the_nodes(
+    clutter_round: tuple[dict, Path], scenario: str
+) -> None:
+    data, out = clutter_round
+    assert [entry["scenario"] for entry in data["results"]] == ["packed", "pile"]
+    (entry,) = [entry for entry in data["results"] if entry["scenario"] == scenario]
+    _check_round(entry, scenario, 5)
+    records = [json.loads(line) for line in (out / "attempts.jsonl").read_text().splitlines()]
+    assert [record["scenario"] for record in records].count(scenario) == entry["rounds"]
+    assert (out / "success_rates.png").stat().st_size > 0
+    assert "| " + scenario + " | blob |" in (out / "results.md").read_text()
 
 
 @pytest.mark.slow
