@@ -35,7 +35,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import rclpy
 from rclpy.client import Client
@@ -50,7 +50,6 @@ from aegdn_core.calibration import shipped_quality_threshold
 from aegdn_core.camera import xyz_quat_from_matrix
 from aegdn_interfaces.msg import PickAttempt
 from aegdn_interfaces.srv import Detect, GetSceneObjects, PickObjects, ResetScene
-from aegdn_ros.detector_params import PoseSource
 from grasp_sim_bridge.camera_rig import T_HAND_CAMERA
 from grasp_sim_bridge.pick_rounds import DEFAULT_MAX_CONSECUTIVE_FAILURES, END_CLEARED, RoundRules, pick_until_done
 from grasp_sim_bridge.report import (
@@ -64,6 +63,9 @@ from grasp_sim_bridge.report import (
     summary_json,
 )
 from grasp_sim_bridge.stop_signals import Interrupted, raise_interrupt, set_stop_handler
+
+if TYPE_CHECKING:  # the detector's parameter module loads torch; the loop only starts the detector
+    from aegdn_ros.detector_params import PoseSource
 
 __all__ = [
     "REQUIRED_DISCOVERY_RANGE",
