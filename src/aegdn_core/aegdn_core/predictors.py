@@ -22,7 +22,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any
 
 import cv2
 import numpy as np
@@ -36,8 +36,13 @@ from aegdn_core.grasp import DetectedGrasp, GraspRectangle, rectangle_corners
 from aegdn_core.peers import GRConvNet, load_ggcnn_weights, load_grconvnet_peer
 from aegdn_core.pipeline import DetectorConfig, GraspDetector, GraspPredictor, ImageGrasps, NetworkPredictor
 from aegdn_core.postprocess import PostprocessConfig
+from aegdn_core.predictor_names import (
+    PREDICTOR_NAMES,
+    PUBLISHED_SYMMETRY,
+    PredictorName,
+    default_grconvnet_weights_path,
+)
 from aegdn_core.preprocess import CropResize, center_crop, metric_crop_side_px, prepare_input, scene_distance_m
-from aegdn_core.symmetry import SymmetrySet
 
 __all__ = [
     "CORNELL_METRES_PER_PX",
@@ -55,11 +60,6 @@ __all__ = [
     "make_predictor",
 ]
 
-PredictorName = Literal["aegdn", "grconvnet", "ggcnn", "blob", "random"]
-PREDICTOR_NAMES: tuple[str, ...] = get_args(PredictorName)
-PUBLISHED_SYMMETRY: dict[str, SymmetrySet] = {"grconvnet": "none", "ggcnn": "none"}
-"""How each peer network was published to run: one pass. The four-turn average is AE-GDN's own setting (the
-detector's default); blob and random ignore it. Comparisons give each predictor its published setting."""
 
 GRCONVNET_INPUT_SIZE_PX = 224
 """The peer's input side: a 224 px crop of the 640x480 Cornell frame."""
@@ -84,13 +84,6 @@ RANDOM_OPENING_M = 0.06
 """The random floor's opening: three quarters of a common parallel gripper's 0.08 m stroke (a Franka hand's),
 wide enough for most tabletop objects, so the floor fails by where it grasps rather than by its width."""
 
-_REPO_ROOT = Path(__file__).resolve().parents[3]
-_GRCONVNET_WEIGHTS_RELATIVE = Path("shared") / "models" / "grconvnet-cornell-rgbd-ch16" / "weights.safetensors"
-
-
-def default_grconvnet_weights_path() -> Path:
-    """The peer's published weights, kept next to the repository (``../shared/models/...``), not shipped."""
-    return _REPO_ROOT.parent / _GRCONVNET_WEIGHTS_RELATIVE
 
 
 def grconvnet_input(

@@ -47,7 +47,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from aegdn_core.errors import InputError
-from aegdn_core.predictors import PUBLISHED_SYMMETRY, default_grconvnet_weights_path
+from aegdn_core.predictor_names import PUBLISHED_SYMMETRY, default_grconvnet_weights_path
 from aegdn_interfaces.msg import PickAttempt
 from aegdn_interfaces.srv import ResetScene
 from aegdn_ros.conversions import color_to_rgb, time_to_ns

@@ -7,6 +7,7 @@ import os
 import re
 import signal
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -86,6 +87,14 @@ def test_piles_never_hold_the_excluded_objects_and_packed_scenes_hold_five_disti
         assert len(set(planned.objects)) == 5
         assert not set(planned.objects) & PILE_EXCLUDED_OBJECTS
     assert all(len(set(p.objects)) == 5 for p in round_plan("packed", 20, seed=1))
+
+
+def test_the_loop_and_benchmark_commands_start_without_torch() -> None:
+    # Only the detector needs the network; every test and user run of these commands would wait for torch.
+    modules = ["grasp_sim_bridge.benchmark", "grasp_sim_bridge.trials"]
+    script = f"import sys\nfor m in {modules!r}: __import__(m)\nprint('torch' in sys.modules)"
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True)
+    assert result.stdout.strip().splitlines()[-1] == "False"
 
 
 def _one_round(scenarios: str, out: Path, extra: tuple[str, ...] = ()) -> dict:
