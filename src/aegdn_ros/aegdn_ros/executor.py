@@ -21,7 +21,7 @@ can serve them. Picks run in the service callback that asked for them (reentrant
 time; a second request meanwhile is refused as busy); the clients answer on other executor threads.
 The action ``~/pick_objects`` runs the same request with feedback at every stage and a cancel that stops
 at the next stage boundary, opens the gripper and retreats to the observation pose.
-Interfaces: ``src/aegdn_ros/README_executor.md``.
+Interfaces: ``src/aegdn_ros/README.md``, its executor section.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -71,6 +72,7 @@ from aegdn_ros.pick_planning import (
 __all__ = [
     "EXECUTE_SERVICE",
     "EXECUTOR_PARAMETERS",
+    "FORGET_FAILURES_SERVICE",
     "MODES",
     "PICK_ACTION",
     "PICK_SERVICE",
@@ -87,6 +89,10 @@ PICK_ACTION = "~/pick_objects"
 """The action form of ``PICK_SERVICE`` (``aegdn_interfaces/action/PickObjects``): feedback and cancel."""
 EXECUTE_SERVICE = "~/execute"
 TRIGGER_SERVICE = "~/trigger"
+FORGET_FAILURES_SERVICE = "~/forget_failed_grasps"
+"""Empties the memory of failed grasps; call it when the scene has changed by other hands (a reset)."""
+FAILED_GRASPS_KEPT = 10
+"""Failed grasps remembered since the last held one, newest kept."""
 RESULT_TOPIC = "~/result"
 ATTEMPTS_TOPIC = "~/attempts"
 MODES = ("single", "multi")
@@ -145,6 +151,12 @@ EXECUTOR_PARAMETERS: tuple[ExecutorParameter, ...] = (
     ExecutorParameter("pregrasp_distance_m", _DEFAULT_PICK.pregrasp_distance_m, "Pre-grasp distance back along "
                       "the approach."),
     ExecutorParameter("lift_distance_m", _DEFAULT_PICK.lift_distance_m, "Straight-up lift after closing."),
+    ExecutorParameter("avoid_failed_within_m", _DEFAULT_PICK.avoid_failed_within_m, "After a pick that did not "
+                      "hold, candidates centred this close to a failed grasp, closing within "
+                      "avoid_failed_within_deg of it, rank after every other acceptable one until a pick holds "
+                      "(0: off; needs the outcome service)."),
+    ExecutorParameter("avoid_failed_within_deg", math.degrees(_DEFAULT_PICK.avoid_failed_within_rad), "Closing "
+                      "lines this close to a failed grasp's count as the same grasp (see avoid_failed_within_m)."),
     ExecutorParameter("observation_pose", list(SIM_OBSERVATION_POSE), "Hand pose [x, y, z, qx, qy, qz, qw] in the "
                       "base frame from which the camera looks at the table (default: the simulator's)."),
     ExecutorParameter("settle_time", 0.0, "Seconds (robot clock) after arriving at the observation pose before an "
@@ -217,6 +229,8 @@ def executor_config_from_values(values: Mapping[str, Any]) -> ExecutorConfig:
         min_grasp_z_m=read_number(values, "min_grasp_z_m"),
         pregrasp_distance_m=read_number(values, "pregrasp_distance_m", 0.0),
         lift_distance_m=read_number(values, "lift_distance_m", 0.0),
+        avoid_failed_within_m=read_number(values, "avoid_failed_within_m", 0.0),
+        avoid_failed_within_rad=math.radians(read_number(values, "avoid_failed_within_deg", 0.0, 90.0)),
     )
     return ExecutorConfig(
         pick=pick,
@@ -372,6 +386,8 @@ class GraspExecutorNode(Node):
         self._busy = threading.Lock()
         self._grasps_ready = threading.Condition()
         self._latest: GraspArray | None = None
+        self._failed_grasps: deque[NDArray[np.float64]] = deque(maxlen=FAILED_GRASPS_KEPT)
+        self._failed_lock = threading.Lock()
         config = self._config
         clients_group = ReentrantCallbackGroup()
         self._move_client = self.create_client(MoveHand, config.move_hand_service, callback_group=clients_group)
@@ -411,6 +427,7 @@ class GraspExecutorNode(Node):
         self.create_service(PickObjects, PICK_SERVICE, self._on_pick, callback_group=commands)
         self.create_service(ExecuteGrasp, EXECUTE_SERVICE, self._on_execute, callback_group=commands)
         self.create_service(Trigger, TRIGGER_SERVICE, self._on_trigger, callback_group=commands)
+        self.create_service(Trigger, FORGET_FAILURES_SERVICE, self._on_forget_failures, callback_group=commands)
         self._pick_action = ActionServer(
             self,
             PickObjectsAction,
@@ -429,7 +446,8 @@ class GraspExecutorNode(Node):
             f"executor ready ({config.mode} mode): grasps from {self.resolve_topic_name(config.grasps_topic)}, arm "
             f"through {config.move_hand_service} and {config.gripper_service}, outcome "
             f"{config.outcome_service or '(none)'}; services {self.resolve_service_name(PICK_SERVICE)}, "
-            f"{self.resolve_service_name(EXECUTE_SERVICE)}, {self.resolve_service_name(TRIGGER_SERVICE)}; action "
+            f"{self.resolve_service_name(EXECUTE_SERVICE)}, {self.resolve_service_name(TRIGGER_SERVICE)}, "
+            f"{self.resolve_service_name(FORGET_FAILURES_SERVICE)}; action "
             f"{self.resolve_service_name(PICK_ACTION)}"
         )
 
@@ -509,6 +527,23 @@ class GraspExecutorNode(Node):
         finally:
             self._busy.release()
         return response
+
+    def _on_forget_failures(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        with self._failed_lock:
+            forgotten = len(self._failed_grasps)
+            self._failed_grasps.clear()
+        response.success, response.message = True, f"{forgotten} failed grasp(s) forgotten"
+        return response
+
+    def _remember_outcome(self, attempt: PickAttempt) -> None:
+        """A held pick changed the scene: forget the failures; a pick that did not hold is remembered."""
+        if not (attempt.executed and attempt.outcome_available):
+            return
+        with self._failed_lock:
+            if attempt.outcome.success:
+                self._failed_grasps.clear()
+            else:
+                self._failed_grasps.append(_target_of(attempt.grasp).T_base_grasp)
 
     def _on_autostart(self) -> None:
         if self._autostart_timer is not None:
@@ -705,13 +740,20 @@ class GraspExecutorNode(Node):
             self.get_logger().warning(attempt.message)
             return
         targets = [_target_of(grasp) for grasp in grasps.grasps]
-        index, checks = select_grasp(targets, config.pick)
+        with self._failed_lock:
+            failed = list(self._failed_grasps)
+        index, checks = select_grasp(targets, config.pick, failed)
         reasons = [f"#{rank}: {check.reason}" for rank, check in enumerate(checks) if not check.accepted]
         for reason in reasons:
             self.get_logger().warning(f"grasp rejected, not executed: {reason}")
         if index is None:
             attempt.message = f"every grasp rejected ({len(reasons)}): " + "; ".join(reasons[:_MAX_REASONS_IN_MESSAGE])
             return
+        best, _ = select_grasp(targets, config.pick)
+        if index != best:
+            self.get_logger().info(
+                f"grasp #{best} is like one that did not hold: taking #{index} (quality {targets[index].quality:.3f})"
+            )
         attempt.grasp = grasps.grasps[index]
         self._execute_plan(plan_pick(targets[index], config.pick, config.T_base_observation), attempt, config, run)
 
@@ -774,6 +816,7 @@ class GraspExecutorNode(Node):
 
     def _finish(self, attempt: PickAttempt, started: float) -> None:
         attempt.duration_s = time.monotonic() - started
+        self._remember_outcome(attempt)
         self._attempts_pub.publish(attempt)
         verdict = (
             ("held" if attempt.outcome.success else "not held") if attempt.outcome_available else attempt.stage

@@ -43,6 +43,7 @@ __all__ = [
     "commanded_opening_m",
     "feedback_stage",
     "hand_pose_from_grasp",
+    "is_same_grasp",
     "plan_pick",
     "rotation_between_rad",
     "select_grasp",
@@ -100,6 +101,11 @@ class PickConfig:
     """Lowest closing point (fingertip centre): a grasp is never closed lower, where the fingers hit the table."""
     pregrasp_distance_m: float = 0.10
     lift_distance_m: float = 0.15
+    avoid_failed_within_m: float = 0.0
+    """After a failed pick, a candidate whose centre lies this close to a failed grasp's, with its closing line
+    within ``avoid_failed_within_rad``, is passed over for the next-best one (0 = off). When every acceptable
+    candidate is like a failed one, the best is still taken: a grasp that may hold beats no pick."""
+    avoid_failed_within_rad: float = math.radians(20.0)
 
     def __post_init__(self) -> None:
         problems = validate_pick_config(self)
@@ -127,10 +133,12 @@ def validate_pick_config(config: PickConfig) -> list[str]:
         "grasp_depth_offset_m": config.grasp_depth_offset_m,
         "pregrasp_distance_m": config.pregrasp_distance_m,
         "lift_distance_m": config.lift_distance_m,
+        "avoid_failed_within_m": config.avoid_failed_within_m,
     }
     problems.extend(f"{name} must be >= 0" for name, value in non_negative.items() if not value >= 0.0)
-    if not 0.0 <= config.max_approach_tilt_rad <= math.pi / 2:
-        problems.append("max_approach_tilt_rad must lie in [0, pi/2]")
+    for name in ("max_approach_tilt_rad", "avoid_failed_within_rad"):
+        if not 0.0 <= getattr(config, name) <= math.pi / 2:
+            problems.append(f"{name} must lie in [0, pi/2]")
     if not (math.isfinite(config.min_quality) and math.isfinite(config.min_grasp_z_m)):
         problems.append("min_quality and min_grasp_z_m must be finite")
     return problems
@@ -298,21 +306,41 @@ def commanded_opening_m(opening_m: float, config: PickConfig) -> float | None:
     return min(config.max_opening_m, max(0.0, opening_m) + config.opening_margin_m)
 
 
-def select_grasp(targets: Sequence[GraspTarget], config: PickConfig) -> tuple[int | None, list[GraspCheck]]:
+def is_same_grasp(
+    T_a: NDArray[np.floating], T_b: NDArray[np.floating], within_m: float, within_rad: float
+) -> bool:
+    """Whether two parallel-jaw grasps are one for the hand: centres within ``within_m`` and closing lines
+    (the y axes) within ``within_rad`` of each other, a half turn counting as no turn."""
+    a, b = np.asarray(T_a, dtype=np.float64), np.asarray(T_b, dtype=np.float64)
+    if float(np.linalg.norm(a[:3, 3] - b[:3, 3])) > within_m:
+        return False
+    cos_angle = abs(float(np.dot(a[:3, 1], b[:3, 1]))) / float(np.linalg.norm(a[:3, 1]) * np.linalg.norm(b[:3, 1]))
+    return math.acos(min(1.0, cos_angle)) <= within_rad
+
+
+def select_grasp(
+    targets: Sequence[GraspTarget], config: PickConfig, failed: Sequence[NDArray[np.floating]] = ()
+) -> tuple[int | None, list[GraspCheck]]:
     """Index of the highest-quality grasp that passes :func:`check_grasp` (None if none), and every check.
 
-    Checks are returned in the order of ``targets``; ties in quality keep that order.
+    With ``config.avoid_failed_within_m`` set, candidates like one of the ``failed`` grasp poses
+    (:func:`is_same_grasp`) rank after every other acceptable one. Checks are returned in the order of
+    ``targets``; ties in quality keep that order.
     """
     checks = [check_grasp(target, config) for target in targets]
-    def rank(index: int) -> float:
-        quality = targets[index].quality
-        return -quality if math.isfinite(quality) else math.inf
 
-    order = sorted(range(len(targets)), key=rank)
-    for index in order:
-        if checks[index].accepted:
-            return index, checks
-    return None, checks
+    def like_a_failure(index: int) -> bool:
+        return config.avoid_failed_within_m > 0.0 and any(
+            is_same_grasp(targets[index].T_base_grasp, T, config.avoid_failed_within_m, config.avoid_failed_within_rad)
+            for T in failed
+        )
+
+    def rank(index: int) -> tuple[bool, float]:
+        quality = targets[index].quality
+        return like_a_failure(index), -quality if math.isfinite(quality) else math.inf
+
+    accepted = [index for index in range(len(targets)) if checks[index].accepted]
+    return (min(accepted, key=rank) if accepted else None), checks
 
 
 def feedback_stage(stage: str, executed: bool) -> str:

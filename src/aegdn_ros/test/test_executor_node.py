@@ -54,13 +54,15 @@ CALL_TIMEOUT_S = 30.0
 START_TIMEOUT_S = 30.0
 
 
-def top_down_grasp(opening_m: float, quality: float = 0.9) -> Grasp:
-    """A grasp at ``GRASP_POINT_M`` approaching straight down, fingers closing along base y."""
+def top_down_grasp(
+    opening_m: float, quality: float = 0.9, point_m: tuple[float, float, float] = GRASP_POINT_M
+) -> Grasp:
+    """A grasp at ``point_m`` approaching straight down, fingers closing along base y."""
     T = np.eye(4)
     T[:3, 0] = (-1.0, 0.0, 0.0)
     T[:3, 1] = (0.0, 1.0, 0.0)
     T[:3, 2] = (0.0, 0.0, -1.0)
-    T[:3, 3] = GRASP_POINT_M
+    T[:3, 3] = point_m
     return Grasp(pose=matrix_to_pose(T), opening_width_m=opening_m, jaw_size_m=opening_m / 2, quality=quality)
 
 
@@ -87,6 +89,7 @@ class FakeArm(Node):
         self.grasps: list[Grasp] = []
         self.stale = False
         self.clear_on_success = False
+        self.holds = True
         self.hold_move = 0
         self.move_held = threading.Event()
         self.move_released = threading.Event()
@@ -97,12 +100,14 @@ class FakeArm(Node):
         self.create_timer(0.05, self._stream, callback_group=group)
 
     def reset(
-        self, grasps: list[Grasp], stale: bool = False, clear_on_success: bool = False, hold_move: int = 0
+        self, grasps: list[Grasp], stale: bool = False, clear_on_success: bool = False, hold_move: int = 0,
+        holds: bool = True,
     ) -> None:
-        """``hold_move`` k > 0: the k-th move from now answers only after ``move_released`` is set."""
+        """``hold_move`` k > 0: the k-th move from now answers only after ``move_released`` is set;
+        ``holds``: what the outcome service says of every grasp."""
         with self.lock:
             self.calls.clear()
-            self.grasps, self.stale, self.clear_on_success = grasps, stale, clear_on_success
+            self.grasps, self.stale, self.clear_on_success, self.holds = grasps, stale, clear_on_success, holds
             self.hold_move = hold_move
             self.move_held.clear()
             self.move_released.clear()
@@ -138,10 +143,12 @@ class FakeArm(Node):
     def _on_outcome(self, request: GetGraspOutcome.Request, response: GetGraspOutcome.Response) -> object:
         with self.lock:
             self.calls.append(Call("outcome"))
-            if self.clear_on_success:
+            if self.clear_on_success and self.holds:
                 self.grasps = []
+            held = self.holds
         response.available = True
-        response.outcome.success, response.outcome.object_name, response.outcome.message = True, "duck", "held"
+        response.outcome.success, response.outcome.object_name = held, "duck" if held else ""
+        response.outcome.message = "held" if held else "nothing between the fingers"
         return response
 
     def stages(self) -> list[str]:
@@ -330,6 +337,41 @@ def set_mode(harness: Harness, mode: str) -> SetParameters.Response:
     return harness.call(SetParameters, "/executor/set_parameters", SetParameters.Request(parameters=[value]))
 
 
+def set_avoidance(harness: Harness, within_m: float) -> SetParameters.Response:
+    value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=within_m)
+    request = SetParameters.Request(parameters=[Parameter(name="avoid_failed_within_m", value=value)])
+    return harness.call(SetParameters, "/executor/set_parameters", request)
+
+
+def test_after_a_grasp_that_did_not_hold_the_next_pick_tries_another_until_the_scene_is_forgotten(
+    harness: Harness,
+) -> None:
+    best, other = top_down_grasp(0.04, quality=0.9), top_down_grasp(0.04, quality=0.6, point_m=(0.55, -0.05, 0.04))
+    harness.arm.reset([best, other], holds=False)
+    assert set_avoidance(harness, 0.02).results[0].successful
+
+    def pick() -> float:
+        response = harness.call(PickObjects, "/executor/pick", PickObjects.Request())
+        (attempt,) = response.attempts
+        assert attempt.executed, attempt.message
+        return round(attempt.grasp.quality, 3)
+
+    try:
+        # Both failed once: neither is fresh any more, so the best comes back.
+        assert [pick(), pick(), pick()] == [0.9, 0.6, 0.9]
+        assert "grasp #0 is like one that did not hold: taking #1" in harness.log()
+        forgotten = harness.call(Trigger, "/executor/forget_failed_grasps", Trigger.Request())
+        assert forgotten.success
+        assert forgotten.message == "3 failed grasp(s) forgotten"
+        assert pick() == 0.9
+        harness.arm.reset([best, other], holds=True)
+        # The other holds, and a held pick forgets the failures: the best is first again.
+        assert [pick(), pick()] == [0.6, 0.9]
+    finally:
+        set_avoidance(harness, 0.0)
+        harness.call(Trigger, "/executor/forget_failed_grasps", Trigger.Request())
+
+
 def test_multi_object_mode_picks_until_no_grasp_is_detected(harness: Harness) -> None:
     result = set_mode(harness, "multi")
     assert result.results[0].successful, result.results[0].reason
@@ -371,6 +413,8 @@ def test_the_default_parameters_make_a_valid_config() -> None:
         ("observation_pose", [0.4, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], "parameter 'observation_pose': quaternion norm"),
         ("base_frame", "", "parameter 'base_frame' must be a non-empty string"),
         ("autostart", 1, "parameter 'autostart' must be true or false"),
+        ("avoid_failed_within_m", -0.01, r"parameter 'avoid_failed_within_m' must lie in \[0.0, inf\]"),
+        ("avoid_failed_within_deg", 95.0, r"parameter 'avoid_failed_within_deg' must lie in \[0.0, 90.0\]"),
         ("workspace_max", [0.1, 0.1, 0.1], "workspace_min_m must be finite and below workspace_max_m"),
     ],
 )

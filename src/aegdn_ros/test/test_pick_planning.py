@@ -20,6 +20,7 @@ from aegdn_ros.pick_planning import (
     commanded_opening_m,
     feedback_stage,
     hand_pose_from_grasp,
+    is_same_grasp,
     plan_pick,
     rotation_between_rad,
     select_grasp,
@@ -217,6 +218,39 @@ def test_selection_returns_none_when_every_grasp_is_rejected() -> None:
     index, checks = select_grasp([target(top_down(0.5, 0.0, 0.02), opening_m=0.2)], CONFIG)
     assert index is None
     assert "exceeds the gripper's maximum" in checks[0].reason
+
+
+AVOIDING = PickConfig(avoid_failed_within_m=0.02, avoid_failed_within_rad=math.radians(20.0))
+
+
+def test_a_grasp_like_a_failed_one_gives_way_to_the_next_best() -> None:
+    failed = top_down(0.5, 0.0, 0.02, 0.0)
+    same_again = target(top_down(0.505, 0.0, 0.02, math.radians(10.0)), quality=0.9)
+    elsewhere = target(top_down(0.5, 0.1, 0.02, 0.0), quality=0.6)
+    assert select_grasp([same_again, elsewhere], CONFIG, failed=[failed])[0] == 0  # off by default
+    assert select_grasp([same_again, elsewhere], AVOIDING, failed=[failed])[0] == 1
+    assert select_grasp([same_again, elsewhere], AVOIDING)[0] == 0  # no failure yet
+
+
+def test_a_turned_grasp_at_the_same_place_is_another_grasp_but_a_half_turn_is_the_same() -> None:
+    failed = top_down(0.5, 0.0, 0.02, 0.0)
+    assert not is_same_grasp(failed, top_down(0.5, 0.0, 0.02, math.pi / 2), 0.02, math.radians(20.0))
+    assert is_same_grasp(failed, top_down(0.5, 0.0, 0.02, math.pi), 0.02, math.radians(20.0))
+    assert not is_same_grasp(failed, top_down(0.53, 0.0, 0.02, 0.0), 0.02, math.radians(20.0))
+
+
+def test_when_every_acceptable_grasp_failed_before_the_best_is_still_taken() -> None:
+    failed = [top_down(0.5, 0.0, 0.02), top_down(0.5, 0.1, 0.02)]
+    again = [target(top_down(0.5, 0.0, 0.02), quality=0.5), target(top_down(0.5, 0.1, 0.02), quality=0.8)]
+    unacceptable = target(top_down(0.5, -0.1, 0.02), opening_m=0.2, quality=0.95)
+    assert select_grasp([*again, unacceptable], AVOIDING, failed=failed)[0] == 1
+
+
+def test_a_pick_config_with_a_negative_avoidance_radius_is_refused() -> None:
+    with pytest.raises(InputError, match="avoid_failed_within_m must be >= 0"):
+        PickConfig(avoid_failed_within_m=-0.01)
+    with pytest.raises(InputError, match=r"avoid_failed_within_rad must lie in \[0, pi/2\]"):
+        PickConfig(avoid_failed_within_rad=2.0)
 
 
 def test_a_pick_config_with_an_inverted_workspace_is_refused() -> None:

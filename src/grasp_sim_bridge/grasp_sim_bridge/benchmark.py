@@ -71,6 +71,7 @@ from grasp_sim_bridge.trials import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     REQUIRED_DISCOVERY_RANGE,
+    RESET_SERVICE,
     RESET_TIMEOUT_S,
     STOP_GRACE_S,
     TERM_GRACE_S,
@@ -328,7 +329,9 @@ class BenchmarkRunner(TrialRunner):
     ) -> RoundRecord:  # fmt: skip
         options = self._benchmark
         request = ResetScene.Request(seed=planned.seed, scenario=planned.scenario, objects=list(planned.objects))
-        reset = self._answer(self._reset, request, RESET_TIMEOUT_S)
+        reset = self.reset_scene(request)
+        if reset is None:
+            raise NodeProcessError(f"{RESET_SERVICE} did not answer within {RESET_TIMEOUT_S:.0f} s")
         if not reset.success:
             _LOG.warning("%s round %d (seed %d): %s", planned.scenario, planned.index, planned.seed, reset.message)
             return dataclasses.replace(record, error=f"scene not reset: {reset.message}")

@@ -43,6 +43,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from std_srvs.srv import Trigger
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -96,6 +97,7 @@ REQUIRED_DISCOVERY_RANGE = "LOCALHOST"
 BASE_FRAME = "base_link"
 RESET_SERVICE = "/reset_scene"
 PICK_SERVICE = "/executor/pick"
+FORGET_FAILURES_SERVICE = "/executor/forget_failed_grasps"
 SCENE_OBJECTS_SERVICE = "/get_scene_objects"
 DETECT_SERVICE = "/detector/detect"
 DETECT_TIMEOUT_S = 10.0
@@ -450,11 +452,12 @@ class TrialRunner(Node):
         self._pick: Client = self.create_client(PickObjects, PICK_SERVICE)
         self._scene: Client = self.create_client(GetSceneObjects, SCENE_OBJECTS_SERVICE)
         self._detect: Client = self.create_client(Detect, DETECT_SERVICE)
+        self._forget: Client = self.create_client(Trigger, FORGET_FAILURES_SERVICE)
 
     def wait_until_ready(self) -> None:
         """Wait for the nodes' services and the detector's grasps topic (or a child's death)."""
         deadline = time.monotonic() + self._options.startup_timeout_s
-        clients = (self._reset, self._pick, self._scene, self._detect)
+        clients = (self._reset, self._pick, self._scene, self._detect, self._forget)
         waits = [(f"service {client.srv_name}", client.service_is_ready) for client in clients]
         waits.append((f"publisher on {GRASPS_TOPIC}", lambda: self.count_publishers(GRASPS_TOPIC) > 0))
         for what, ready in waits:
@@ -482,6 +485,13 @@ class TrialRunner(Node):
         if response is None:
             raise NodeProcessError(f"{client.srv_name} did not answer within {timeout_s:.0f} s")
         return response
+
+    def reset_scene(self, request: ResetScene.Request) -> ResetScene.Response | None:
+        """Reset the simulator's scene (None when it did not answer); the executor forgets the old scene's
+        failed grasps, which say nothing of the new one."""
+        reset = self._call(self._reset, request, RESET_TIMEOUT_S)
+        self._answer(self._forget, Trigger.Request(), RESET_TIMEOUT_S)
+        return reset
 
     def scene_objects(self) -> GetSceneObjects.Response:
         """What the simulator has on the table, has removed after held grasps, and has lost off the table."""
@@ -521,7 +531,7 @@ class TrialRunner(Node):
 
         with unfinished_on_node_loss(failed):
             request = ResetScene.Request(seed=seed, object_count=options.objects_per_scene, split=options.split)
-            reset = self._call(self._reset, request, RESET_TIMEOUT_S)
+            reset = self.reset_scene(request)
             if reset is None or not reset.success:
                 return failed(f"scene not reset: {'no answer' if reset is None else reset.message}")
             objects = tuple(str(name) for name in reset.object_names)
