@@ -84,6 +84,7 @@ from grasp_sim_bridge.trials import (
     discovery_is_loopback,
     node_commands,
     raise_interrupt,
+    ros_param,
     run_log_dir,
     set_stop_handler,
     unfinished_on_node_loss,
@@ -139,6 +140,7 @@ class BenchmarkOptions:
     aegdn_weights: str = ""
     grconvnet_weights: str = ""
     detector_params: tuple[str, ...] = ()
+    executor_params: tuple[str, ...] = ()
     startup_timeout_s: float = 180.0
     domain_id: int = -1
     log_dir: str = ""
@@ -205,8 +207,10 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchmarkOptions:
                         help=f"every predictor's quality threshold (default {DEFAULT_MIN_QUALITY}, the loop's)")
     parser.add_argument("--weights", default="", help="AE-GDN checkpoint (default: the shipped weights)")
     parser.add_argument("--grconvnet-weights", default="", help="GR-ConvNet state dict (default: the peer's)")
-    parser.add_argument("--detector-param", action="append", default=[], metavar="NAME:=VALUE",
+    parser.add_argument("--detector-param", action="append", type=ros_param, default=[], metavar="NAME:=VALUE",
                         help="passed to every detector")
+    parser.add_argument("--executor-param", action="append", type=ros_param, default=[], metavar="NAME:=VALUE",
+                        help="passed to every executor, e.g. avoid_failed_within_m:=0.02")
     parser.add_argument("--startup-timeout", type=float, default=180.0, help="seconds for the nodes to come up")
     parser.add_argument("--domain-id", type=int, default=-1,
                         help="ROS domain of the run (default: one of its own; give concurrent runs different ones)")
@@ -237,6 +241,7 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchmarkOptions:
         aegdn_weights=args.weights,
         grconvnet_weights=args.grconvnet_weights,
         detector_params=tuple(args.detector_param),
+        executor_params=tuple(args.executor_param),
         startup_timeout_s=args.startup_timeout,
         domain_id=args.domain_id,
         log_dir=args.log_dir,
@@ -381,14 +386,15 @@ class _Progress:
     sheet_rounds: list[int] = field(default_factory=list)
 
 
-def _trial_options(options: BenchmarkOptions, predictor: str) -> TrialOptions:
+def trial_options(options: BenchmarkOptions, predictor: str) -> TrialOptions:
     published = [f"symmetry:={PUBLISHED_SYMMETRY[predictor]}"] if predictor in PUBLISHED_SYMMETRY else []
     detector = [f"model:={predictor}", *published, *options.detector_params]
     weights = {"aegdn": options.aegdn_weights, "grconvnet": options.grconvnet_weights}.get(predictor, "")
     bridge = (f"ycb_dir:={options.objects_folder}", f"seed:={options.seed}")
     return TrialOptions(
         scene="single", weights=weights, min_quality=options.min_quality, bridge_params=bridge,
-        detector_params=tuple(detector), startup_timeout_s=options.startup_timeout_s,
+        detector_params=tuple(detector), executor_params=options.executor_params,
+        startup_timeout_s=options.startup_timeout_s,
         max_consecutive_failures=options.max_consecutive_failures,
     )  # fmt: skip
 
@@ -424,7 +430,7 @@ def _play_rounds(
     it cut short attached) with the rounds before it in ``progress``.
     """
     log_dir.mkdir(parents=True, exist_ok=True)
-    node_options = _trial_options(options, predictor)
+    node_options = trial_options(options, predictor)
     with ChildProcesses(env, log_dir) as children:
         started = time.monotonic()
         for name, command in node_commands(node_options).items():

@@ -196,7 +196,8 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _ros_param(text: str) -> str:
+def ros_param(text: str) -> str:
+    """argparse type of a NAME:=VALUE node parameter."""
     if not _PARAM_PATTERN.fullmatch(text):
         raise argparse.ArgumentTypeError(f"expected NAME:=VALUE, got {text!r}")
     return text
@@ -224,9 +225,9 @@ def parse_args(argv: Sequence[str] | None = None) -> TrialOptions:
         default=DEFAULT_MIN_QUALITY,
         help=f"detector quality_threshold and executor min_quality (default {DEFAULT_MIN_QUALITY})",
     )
-    parser.add_argument("--bridge-param", action="append", type=_ros_param, default=[], metavar="NAME:=VALUE")
-    parser.add_argument("--detector-param", action="append", type=_ros_param, default=[], metavar="NAME:=VALUE")
-    parser.add_argument("--executor-param", action="append", type=_ros_param, default=[], metavar="NAME:=VALUE")
+    parser.add_argument("--bridge-param", action="append", type=ros_param, default=[], metavar="NAME:=VALUE")
+    parser.add_argument("--detector-param", action="append", type=ros_param, default=[], metavar="NAME:=VALUE")
+    parser.add_argument("--executor-param", action="append", type=ros_param, default=[], metavar="NAME:=VALUE")
     parser.add_argument("--pose-source", choices=("tf", "hand_pose"), default="tf",
                         help="the detector's camera pose: from the bridge's TF tree (default) or its hand_pose topic")
     parser.add_argument("--trial-timeout", type=float, default=120.0, help="seconds one trial may take (120)")

@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from grasp_sim_bridge.benchmark import main, parse_args, round_plan
+from grasp_sim_bridge.benchmark import main, parse_args, round_plan, trial_options
 from grasp_sim_bridge.benchmark_scenes import PILE_EXCLUDED_OBJECTS
+from grasp_sim_bridge.trials import node_commands
 from grasp_sim_bridge.ycb import YCB_BENCHMARK_OBJECTS, default_ycb_dir
 
 BENCHMARK_TIMEOUT_S = 900.0
@@ -25,7 +26,7 @@ needs_ycb = pytest.mark.skipif(not HAVE_YCB, reason=f"the YCB objects are not at
 @pytest.mark.parametrize(
     "bad",
     [["--scenario", "kitchen"], ["--predictor", "oracle"], ["--rounds", "0"], ["--min-quality", "-1"],
-     ["--scenario", "packed,shelf"]],
+     ["--scenario", "packed,shelf"], ["--executor-param", "avoid_failed_within_m=0.02"]],
 )  # fmt: skip
 def test_unusable_options_exit_with_status_2_and_one_line(bad: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as raised:
@@ -40,6 +41,14 @@ def test_all_means_every_scenario_and_predictor_and_a_list_picks_some() -> None:
     assert options.predictors == ("aegdn", "grconvnet", "blob", "random")
     picked = parse_args(["--scenario", "pile,packed", "--predictor", "blob"])
     assert (picked.scenarios, picked.predictors) == (("pile", "packed"), ("blob",))
+
+
+def test_executor_parameters_reach_every_predictors_executor_command() -> None:
+    options = parse_args(["--predictor", "aegdn,blob", "--executor-param", "avoid_failed_within_m:=0.02"])
+    for predictor in options.predictors:
+        executor = node_commands(trial_options(options, predictor))["executor"]
+        assert "avoid_failed_within_m:=0.02" in executor
+    assert "avoid_failed_within_m:=0.02" not in node_commands(trial_options(options, "blob"))["detector"]
 
 
 def _errors(caplog: pytest.LogCaptureFixture) -> list[str]:
