@@ -63,6 +63,7 @@ from aegdn_ros.pick_planning import (
     GraspTarget,
     PickConfig,
     PickPlan,
+    best_accepted,
     check_grasp,
     feedback_stage,
     plan_pick,
@@ -749,7 +750,7 @@ class GraspExecutorNode(Node):
         if index is None:
             attempt.message = f"every grasp rejected ({len(reasons)}): " + "; ".join(reasons[:_MAX_REASONS_IN_MESSAGE])
             return
-        best, _ = select_grasp(targets, config.pick)
+        best = best_accepted(targets, checks, config.pick)  # the same checks, without the memory
         if index != best:
             self.get_logger().info(
                 f"grasp #{best} is like one that did not hold: taking #{index} (quality {targets[index].quality:.3f})"

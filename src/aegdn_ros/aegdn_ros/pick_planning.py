@@ -38,6 +38,7 @@ __all__ = [
     "PickConfig",
     "PickPlan",
     "approach_tilt_rad",
+    "best_accepted",
     "check_grasp",
     "closing_pose",
     "commanded_opening_m",
@@ -328,6 +329,16 @@ def select_grasp(
     ``targets``; ties in quality keep that order.
     """
     checks = [check_grasp(target, config) for target in targets]
+    return best_accepted(targets, checks, config, failed), checks
+
+
+def best_accepted(
+    targets: Sequence[GraspTarget],
+    checks: Sequence[GraspCheck],
+    config: PickConfig,
+    failed: Sequence[NDArray[np.floating]] = (),
+) -> int | None:
+    """The choice of :func:`select_grasp` among ``targets`` already checked as ``checks`` (None if none passed)."""
 
     def like_a_failure(index: int) -> bool:
         return config.avoid_failed_within_m > 0.0 and any(
@@ -340,7 +351,7 @@ def select_grasp(
         return like_a_failure(index), -quality if math.isfinite(quality) else math.inf
 
     accepted = [index for index in range(len(targets)) if checks[index].accepted]
-    return (min(accepted, key=rank) if accepted else None), checks
+    return min(accepted, key=rank) if accepted else None
 
 
 def feedback_stage(stage: str, executed: bool) -> str:
